@@ -35,7 +35,7 @@ class Progress:
         self.t0 = time.monotonic()
         self.done = 0.0
         self._last = -1e9
-        self._drawn = False
+        self._shown = -1.0  # the `done` last drawn
 
     def __call__(self, done: float, total: float | None = None) -> None:
         self.update(done, total)
@@ -49,9 +49,11 @@ class Progress:
         self.done = float(done)
         now = time.monotonic()
         period = 0.2 if self.tty else self.plain_every_s
-        if not self.enabled or (now - self._last < period and self.done < self.total):
+        finished = self.total > 0 and self.done >= self.total
+        if not self.enabled or self.done == self._shown:
             return
-        self._last = now
+        if now - self._last < period and not finished:
+            return
         self._emit(now)
 
     def line(self, now: float | None = None) -> str:
@@ -70,6 +72,7 @@ class Progress:
         return f"{shown:.4g}{unit}, {rate / self.scale:.3g}{unit}/s, {_clock(elapsed)} elapsed"
 
     def _emit(self, now: float) -> None:
+        self._last, self._shown = now, self.done
         text = self.line(now)
         if self.tty:
             bar = ""
@@ -77,7 +80,6 @@ class Progress:
                 filled = int(BAR_WIDTH * min(self.done / self.total, 1.0))
                 bar = "[" + "#" * filled + "-" * (BAR_WIDTH - filled) + "] "
             print(f"\r{self.label}: {bar}{text}\x1b[K", end="", file=self.stream, flush=True)
-            self._drawn = True
         else:
             print(f"{self.label}: {text}", file=self.stream, flush=True)
 
@@ -85,7 +87,7 @@ class Progress:
         """Draw the final state (once) and end the terminal line."""
         if not self.enabled:
             return
-        if self.done < self.total or not self._drawn or self.tty:
+        if self.done != self._shown:
             self._emit(time.monotonic())
         if self.tty:
             print(file=self.stream, flush=True)

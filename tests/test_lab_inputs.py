@@ -58,3 +58,22 @@ def test_progress_plain_lines_off_a_terminal() -> None:
     lines = out.getvalue().splitlines()
     assert lines[-1].startswith("redecode: 4 of 4 files (100.0 %)")
     assert "ETA" in lines[0] and "\r" not in out.getvalue()
+
+
+def test_progress_draws_the_end_once_and_a_bar_on_a_terminal() -> None:
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    plain = io.StringIO()
+    p = Progress("x", total=2, stream=plain, plain_every_s=3600.0)
+    p.update(1)
+    p.update(2)
+    p.update(2)
+    p.close()
+    assert plain.getvalue().count("(100.0 %)") == 1
+    tty = Tty()
+    p = Progress("x", total=2, stream=tty)
+    p.update(2)
+    p.close()
+    assert "\r" in tty.getvalue() and "[" + "#" * 24 + "]" in tty.getvalue()

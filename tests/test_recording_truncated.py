@@ -120,7 +120,7 @@ def test_recover_command_prints_counts(tmp_path: Path) -> None:
                        capture_output=True, text=True, timeout=60, check=False)
     assert r.returncode == 0, r.stderr
     assert "kept 20 messages" in r.stdout and "bytes unreadable" in r.stdout
-    assert "recover: 100.0%" in r.stderr  # the progress line
+    assert "(100.0 %)" in r.stderr and "MB/s" in r.stderr  # the progress line
     assert reader.is_complete(out)
     r = subprocess.run([sys.executable, "-m", "sixaxis.cli", "recover", str(tmp_path / "nope")],
                        capture_output=True, text=True, timeout=60, check=False)
