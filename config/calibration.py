@@ -11,6 +11,15 @@ A calibration file is TOML (read with tomllib)::
     offset_v = 0.0              # optional, volts subtracted before scaling
     range_v = 10.0              # optional, input range +-V (DAQ channel limit)
 
+    [imu]                       # optional: the reference IMU's mounting (sixaxis calibrate)
+    mount = [0.0, 0.0, 0.0, 1.0]  # IMU->pedestal rotation [x, y, z, w], unit quaternion;
+                                # the decode service uses it in place of decoder.imu_mount
+
+    [decoupling]                # optional: a fitted 6x12 decoupling matrix (sixaxis calibrate
+    matrix = [[...12...], ...]  # --decoupling): wrench [F_a; F_e] (N) = matrix @ forces (N),
+                                # in place of the model's eqs. 1-2; 6 rows of 12 numbers.
+                                # Validated and stored; the decoder does not apply it yet.
+
 Validation reports every problem at once, each naming the file, the dotted key,
 the expected type and the value found (the style of coverage.py and
 scikit-build-core), so one edit fixes a file.
@@ -59,6 +68,8 @@ class Calibration:
     channels: tuple[ChannelCalibration, ...]
     source: str = "default"  # file path, or "default" / "sim charge-amplifier model"
     meta: dict[str, Any] = field(default_factory=dict)
+    imu_mount: tuple[float, float, float, float] | None = None  # [imu] mount, IMU->pedestal
+    decoupling: tuple[tuple[float, ...], ...] | None = None  # [decoupling] matrix, 6 x 12
 
     def __post_init__(self) -> None:
         if len(self.channels) != N_CHANNELS:
@@ -87,7 +98,7 @@ class Calibration:
 
     def to_dict(self) -> dict[str, Any]:
         """A TOML-shaped dict (what a recorder stores next to the data)."""
-        return {
+        out: dict[str, Any] = {
             "meta": dict(self.meta, source=self.source),
             "channels": [
                 {"name": c.name, "sensitivity_n_per_v": c.sensitivity_n_per_v,
@@ -95,7 +106,11 @@ class Calibration:
                 for c in self.channels
             ],
         }
-
+        if self.imu_mount is not None:
+            out["imu"] = {"mount": list(self.imu_mount)}
+        if self.decoupling is not None:
+            out["decoupling"] = {"matrix": [list(row) for row in self.decoupling]}
+        return out
 
     def to_toml(self) -> str:
         """The calibration as a file `load_calibration` reads back (for recordings)."""
@@ -107,6 +122,12 @@ class Calibration:
             lines += ["", "[[channels]]", f"name = {_toml_value(c.name)}",
                       f"sensitivity_n_per_v = {c.sensitivity_n_per_v!r}",
                       f"offset_v = {c.offset_v!r}", f"range_v = {c.range_v!r}"]
+        if self.imu_mount is not None:
+            lines += ["", "[imu]", "mount = [" + ", ".join(map(repr, self.imu_mount)) + "]"]
+        if self.decoupling is not None:
+            lines += ["", "[decoupling]", "matrix = ["]
+            lines += ["  [" + ", ".join(map(repr, row)) + "]," for row in self.decoupling]
+            lines.append("]")
         return "\n".join(lines) + "\n"
 
 
@@ -151,12 +172,15 @@ _CHANNEL_KEYS: dict[str, str] = {
 }
 
 
+_TABLES = ("meta", "channels", "imu", "decoupling")
+
+
 def from_dict(data: dict[str, Any], source: str = "<dict>") -> Calibration:
     """Validate a parsed calibration document; raises CalibrationError listing every problem."""
     errors: list[str] = []
     for key in data:
-        if key not in ("meta", "channels"):
-            errors.append(f"{key}: unknown key (expected 'meta' and 'channels')")
+        if key not in _TABLES:
+            errors.append(f"{key}: unknown key (known: {', '.join(_TABLES)})")
     meta = data.get("meta", {})
     if not isinstance(meta, dict):
         errors.append(f"meta: expected a table, got {_describe(meta)}")
@@ -201,9 +225,66 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> Calibration:
         if len(values) == 3 and isinstance(name, str):
             channels.append(ChannelCalibration(name, values["sensitivity_n_per_v"],
                                                values["offset_v"], values["range_v"]))
+    mount = _imu_mount(data.get("imu"), errors)
+    decoupling = _decoupling(data.get("decoupling"), errors)
     if errors:
         raise CalibrationError(source, errors)
-    return Calibration(tuple(channels), source=source, meta=dict(meta))
+    return Calibration(tuple(channels), source=source, meta=dict(meta), imu_mount=mount,
+                       decoupling=decoupling)
+
+
+def _imu_mount(table: object, errors: list[str]) -> tuple[float, float, float, float] | None:
+    """The optional [imu] table: mount = [x, y, z, w], a unit quaternion (normalised)."""
+    if table is None:
+        return None
+    if not isinstance(table, dict):
+        errors.append(f"imu: expected a table, got {_describe(table)}")
+        return None
+    for key in table:
+        if key != "mount":
+            errors.append(f"imu.{key}: unknown key (known: mount)")
+    q = table.get("mount")
+    expected = "a unit quaternion [x, y, z, w] (IMU to pedestal rotation)"
+    if q is None:
+        errors.append(f"imu.mount: missing, expected {expected}")
+        return None
+    ok = (isinstance(q, list) and len(q) == 4 and all(_is_number(v) for v in q)
+          and math.isfinite(norm := math.sqrt(sum(float(v) ** 2 for v in q)))
+          and abs(norm - 1.0) < 1e-3)
+    if not ok:
+        errors.append(f"imu.mount: expected {expected}, got {_describe(q)}")
+        return None
+    x, y, z, w = (float(v) / norm for v in q)
+    return (x, y, z, w)
+
+
+def _decoupling(table: object, errors: list[str]) -> tuple[tuple[float, ...], ...] | None:
+    """The optional [decoupling] table: matrix = 6 rows of 12 finite numbers."""
+    if table is None:
+        return None
+    if not isinstance(table, dict):
+        errors.append(f"decoupling: expected a table, got {_describe(table)}")
+        return None
+    for key in table:
+        if key != "matrix":
+            errors.append(f"decoupling.{key}: unknown key (known: matrix)")
+    m = table.get("matrix")
+    expected = f"6 rows of {N_CHANNELS} finite numbers (wrench N per branch force N)"
+    if m is None:
+        errors.append(f"decoupling.matrix: missing, expected {expected}")
+        return None
+    if not isinstance(m, list) or len(m) != 6:
+        errors.append(f"decoupling.matrix: expected {expected}, got {_describe(m)}")
+        return None
+    rows: list[tuple[float, ...]] = []
+    for i, row in enumerate(m):
+        if not (isinstance(row, list) and len(row) == N_CHANNELS
+                and all(_is_number(v) and math.isfinite(float(v)) for v in row)):
+            errors.append(f"decoupling.matrix[{i}]: expected {N_CHANNELS} finite numbers, "
+                          f"got {_describe(row)}")
+            continue
+        rows.append(tuple(float(v) for v in row))
+    return tuple(rows) if len(rows) == 6 else None
 
 
 def load_calibration(path: str | Path) -> Calibration:

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from config.calibration import Calibration, resolve
+from config.calibration import Calibration, default_calibration, resolve
 from config.urls import Option, SourceURLError, parse
 from daq.base import ForceEvent, ForceSource
 from daq.charge_amp import ChargeAmpChain
@@ -37,7 +37,7 @@ SCHEME = "sim"
 # ~10 us/sample) it jumps instead, keeping the orientation of the last sample read.
 FAST_FORWARD_MAX_S = 600.0
 USAGE = ("sim://SCENARIO?rate=HZ&realtime=true|false&seed=N&noise=V_RMS&ac=true|false"
-         "&tau=S&block_ms=MS&dead=CH[,CH...]&model=PRESET&duration=S&rest_s=S")
+         "&tau=S&block_ms=MS&dead=CH[,CH...]&model=PRESET&duration=S&rest_s=S&nominal=false")
 OPTIONS: dict[str, Option] = {
     "rate": Option(float, 1000.0, "sample rate, Hz"),
     "realtime": Option(bool, True, "pace blocks to the wall clock; false = as fast as read()"),
@@ -50,6 +50,10 @@ OPTIONS: dict[str, Option] = {
     "model": Option(str, "", "sensor model preset; empty = the daemon's preset or paper-sim"),
     "duration": Option(float, 0.0, "stop (EOFError) after this many seconds; 0 = endless"),
     "rest_s": Option(float, 0.0, "seconds at rest before the scenario starts (for a tare)"),
+    # A wrong calibration file then mis-scales the recorded newtons (sixaxis calibrate's
+    # tests); by default the simulated chain is exactly what the calibration says.
+    "nominal": Option(bool, False, "the simulated amplifiers are the nominal chain "
+                      "(0.5 V/N, no offset) whatever calibration the acquisition applies"),
 }
 
 
@@ -114,6 +118,8 @@ class SimForceSource(ForceSource):
         self.model_name = model
         self.total = round(o["duration"] * self.rate_hz) if o["duration"] > 0 else 0
         self.calibration = resolve(calibration)
+        # The chain the simulated hardware really is (see the `nominal` option).
+        self.hardware = default_calibration() if o["nominal"] else self.calibration
         self.truth: SimTruth | None = None
         self._model: Any = None
         self._stream: Any = None
@@ -131,7 +137,7 @@ class SimForceSource(ForceSource):
 
         self._model = load_model(self.model_name)
         self._stream = MotionStream(self.scenario, rate_hz=self.rate_hz)
-        self._chain = ChargeAmpChain(self.rate_hz, self.calibration, tau_s=self.tau_s,
+        self._chain = ChargeAmpChain(self.rate_hz, self.hardware, tau_s=self.tau_s,
                                      noise_v=self.noise_v, dead=self.dead, seed=self.seed)
         self._t0 = (time.time_ns(), time.monotonic_ns())
 

@@ -76,6 +76,9 @@ class ImuErrorModel:
                                                 50.0 * math.cos(math.radians(60.0)), 0.0)
     mag_noise_ut: float = 0.3  # assumed white noise per axis
     mag_resolution_ut: float = 0.0  # quantisation of the magnetometer (0: none)
+    # Mounting: the IMU->pedestal rotation [x, y, z, w] (decoder.imu_mount's convention:
+    # v_pedestal = R(mount) v_imu); identity = IMU axes along the pedestal's.
+    mount: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
 
     @classmethod
     def table3(cls, gravity: tuple[float, float, float] = (G0, 0.0, 0.0)) -> ImuErrorModel:
@@ -144,6 +147,16 @@ def rotate_inverse(quat: F64, v: F64) -> F64:
     return np.asarray(v + w * t + np.cross(u, t), dtype=np.float64)
 
 
+def _multiply(p: F64, q: F64) -> F64:
+    """Hamilton product p * q per row ([x, y, z, w]; q may be one quaternion (4,))."""
+    q = np.broadcast_to(q, p.shape)
+    pv, pw, qv, qw = p[:, :3], p[:, 3:4], q[:, :3], q[:, 3:4]
+    out = np.empty_like(p)
+    out[:, :3] = pw * qv + qw * pv + np.cross(pv, qv)
+    out[:, 3:4] = pw * qw - np.sum(pv * qv, axis=1, keepdims=True)
+    return out
+
+
 def specific_force(motion: MotionLike, gravity: F64) -> F64:
     """Accelerometer reading of an ideal IMU on the pedestal: R01^T (a - g)."""
     return rotate_inverse(np.asarray(motion.quat), np.asarray(motion.acc) - gravity)
@@ -200,6 +213,11 @@ class ImuSimulator:
         g = np.asarray(m.gravity, dtype=np.float64)
         true_acc_g = specific_force(motion, g) / G0
         true_gyro_dps = np.asarray(motion.body_rate, dtype=np.float64) / DEG
+        mounted = m.mount != (0.0, 0.0, 0.0, 1.0)
+        if mounted:  # the IMU measures in its own axes: R(mount)^T v_pedestal
+            mq = np.tile(np.asarray(m.mount, dtype=np.float64), (len(true_acc_g), 1))
+            true_acc_g = rotate_inverse(mq, true_acc_g)
+            true_gyro_dps = rotate_inverse(mq, true_gyro_dps)
         filt = self._lowpass(np.hstack([true_acc_g, true_gyro_dps]))
         n = len(filt)
         acc_g = filt[:, :3] + self.acc_bias_g
@@ -215,6 +233,8 @@ class ImuSimulator:
         if m.gyro_resolution_dps > 0:
             gyro_dps = np.round(gyro_dps / m.gyro_resolution_dps) * m.gyro_resolution_dps
         quat = np.asarray(motion.quat, dtype=np.float64)
+        if mounted:  # the IMU's own orientation: IMU -> pedestal -> ground
+            quat = _multiply(quat, np.asarray(m.mount, dtype=np.float64))
         mag = rotate_inverse(quat, np.broadcast_to(np.asarray(m.mag_field_ut, float), (n, 3)))
         if m.mag_noise_ut > 0:
             mag = mag + self._mag_rng.normal(0.0, m.mag_noise_ut, (n, 3))
@@ -321,10 +341,26 @@ SIM_OPTIONS: dict[str, Option] = {
     "block": Option(int, 0, "samples per block; 0 = rate/50"),
     "gravity": Option(str, "", "gravity vector GX,GY,GZ in m/s^2, ground frame; "
                       "default 9.80665,0,0"),
+    "mount": Option(str, "", "IMU->pedestal rotation X,Y,Z,W (decoder.imu_mount's "
+                    "convention); default 0,0,0,1 (IMU axes = pedestal axes)"),
 }
 SIM_USAGE = ("sim://SCENARIO?rate=200&seed=0&realtime=true&duration=0&ideal=false&block=0"
              "&rest_s=0&model=table3"
-             "&gravity=9.80665,0,0")
+             "&gravity=9.80665,0,0&mount=0,0,0,1")
+
+
+def _parse_mount(url: str, text: str) -> tuple[float, float, float, float]:
+    """`mount=X,Y,Z,W`: a unit quaternion (normalised here), else SourceURLError."""
+    try:
+        q = np.array([float(v) for v in text.split(",")], dtype=np.float64)
+    except ValueError:
+        q = np.zeros(0)
+    norm = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
+    if not (math.isfinite(norm) and abs(norm - 1.0) < 1e-3):
+        raise SourceURLError(f"{url!r}: mount={text!r}, expected a unit quaternion X,Y,Z,W "
+                             f"(form: {SIM_USAGE})")
+    x, y, z, w = (float(v) for v in q / norm)
+    return (x, y, z, w)
 
 
 class SimImuSource(ImuSource):
@@ -376,6 +412,8 @@ class SimImuSource(ImuSource):
                 raise SourceURLError(f"{url!r}: model={u.options['model']!r}: {e.args[0]} "
                                      f"(form: {SIM_USAGE})") from None
             model = replace(model, gravity=gravity)
+        if u.options["mount"]:
+            model = replace(model, mount=_parse_mount(url, u.options["mount"]))
         self.model = model
         self._stream: MotionStreamLike | None = None
         self._sim: ImuSimulator | None = None

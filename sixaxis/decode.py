@@ -194,6 +194,16 @@ class _Resume:
     gap_s: float = 0.0  # lost time the fused filter grows its uncertainty over
 
 
+def _calibration_mount(path: str) -> npt.NDArray[np.float64] | None:
+    """The [imu] mount of the calibration file at `path` ("" or no such table: None)."""
+    if not path:
+        return None
+    from config.calibration import load_calibration
+
+    mount = load_calibration(path).imu_mount
+    return None if mount is None else np.asarray(mount, dtype=float)
+
+
 class DecodeService:
     """Turns raw topics into decoded topics (see the module docstring)."""
 
@@ -223,6 +233,16 @@ class DecodeService:
         self.attitude_config = base(**changes)
         self.imu_mount = np.asarray(cfg.decoder.imu_mount, dtype=float)
         self.imu_mount /= np.linalg.norm(self.imu_mount)
+        self.imu_mount_source = "decoder.imu_mount"
+        measured = _calibration_mount(cfg.acquire.calibration)
+        if measured is not None:
+            # The calibration file's [imu] mount (measured by `sixaxis calibrate`) wins.
+            if abs(float(np.dot(measured, self.imu_mount))) < 1.0 - 1e-9:
+                log.warning("decoder.imu_mount %s is overridden by [imu] mount %s of %s",
+                            list(cfg.decoder.imu_mount), list(measured),
+                            cfg.acquire.calibration)
+            self.imu_mount = measured
+            self.imu_mount_source = f"{cfg.acquire.calibration} [imu] mount"
         self.reset_rad = math.radians(cfg.decoder.reset_sigma_deg)
         self.auto_mask = auto_mask
         self.clock = clock  # monotonic seconds (tests drive the IMU wait with their own)
