@@ -71,6 +71,7 @@ EDGE_S = 0.05  # dropped around a saturated force sample or a clipped IMU value
 MIN_FIT_SAMPLES = 200
 MAX_LAG_S = 0.1  # IMU time offsets searched within +-this
 MIN_CORRELATION = 0.9  # below this a channel's fit is not trusted (dead or disconnected)
+MAX_PLAUSIBLE_CHANGE = 0.3  # a larger change of sensitivity is flagged (wrong preset?)
 
 
 @dataclass(frozen=True)
@@ -638,6 +639,12 @@ def calibrate(path: str | Path, *, holdout: float = 0.3, bandwidth_hz: float | N
             gain[i] = 1.0 / prior.scale_n_per_v[i]
             offset[i] = prior.offset_v[i]
     sens = 1.0 / gain
+    change = np.abs(sens / prior.scale_n_per_v - 1.0)
+    if change.max() > MAX_PLAUSIBLE_CHANGE:
+        warnings.append(f"sensitivities change by up to {100 * change.max():.0f} % "
+                        f"(channel {prior.names[int(np.argmax(change))]}): a wrong sensor "
+                        f"preset ({preset or run.config.sensor.preset!r}; --preset) or a "
+                        "calibration file of another sensor?")
     sens_sigma = f.gain_sigma / gain**2
     new_channels = tuple(replace(c, sensitivity_n_per_v=float(sens[i]),
                                  offset_v=float(offset[i]))
