@@ -718,9 +718,11 @@ def plot(result: Result, path: str | Path) -> Path:
     ax2.bar(x - w / 2, result.before.channel_rms_n, w, label="before", color="tab:red")
     ax2.bar(x + w / 2, result.after.channel_rms_n, w, label="after", color="tab:green")
     ax2.set_yscale("log")
+    top = max(max(result.before.channel_rms_n), max(result.after.channel_rms_n))
+    ax2.set_ylim(top=top * 8.0)  # room for the legend above the bars
     ax2.set_ylabel("held-out force residual\nRMS vs FDE(IMU), N")
     ax2.set_xticks(x, names)
-    ax2.legend(fontsize=8, title=(f"eq. 39 specific force {result.before.specific_force_pct:.2f}"
+    ax2.legend(fontsize=8, ncol=2, loc="upper center", title=(f"eq. 39 specific force {result.before.specific_force_pct:.2f}"
                                   f" -> {result.after.specific_force_pct:.2f} %"),
                title_fontsize=8)
     fig.tight_layout()
