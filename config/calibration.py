@@ -233,45 +233,44 @@ def from_dict(data: dict[str, Any], source: str = "<dict>") -> Calibration:
                        decoupling=decoupling)
 
 
-def _imu_mount(table: object, errors: list[str]) -> tuple[float, float, float, float] | None:
-    """The optional [imu] table: mount = [x, y, z, w], a unit quaternion (normalised)."""
+def _single_key_table(table: object, name: str, key: str, expected: str,
+                      errors: list[str]) -> object | None:
+    """The value of the one key of an optional table (None when the table is absent or
+    the value is missing, with the problem appended to `errors`)."""
     if table is None:
         return None
     if not isinstance(table, dict):
-        errors.append(f"imu: expected a table, got {_describe(table)}")
+        errors.append(f"{name}: expected a table, got {_describe(table)}")
         return None
-    for key in table:
-        if key != "mount":
-            errors.append(f"imu.{key}: unknown key (known: mount)")
-    q = table.get("mount")
+    for k in table:
+        if k != key:
+            errors.append(f"{name}.{k}: unknown key (known: {key})")
+    value = table.get(key)
+    if value is None:
+        errors.append(f"{name}.{key}: missing, expected {expected}")
+    return value
+
+
+def _imu_mount(table: object, errors: list[str]) -> tuple[float, float, float, float] | None:
+    """The optional [imu] table: mount = [x, y, z, w], a unit quaternion (normalised)."""
     expected = "a unit quaternion [x, y, z, w] (IMU to pedestal rotation)"
+    q = _single_key_table(table, "imu", "mount", expected, errors)
     if q is None:
-        errors.append(f"imu.mount: missing, expected {expected}")
         return None
-    ok = (isinstance(q, list) and len(q) == 4 and all(_is_number(v) for v in q)
-          and math.isfinite(norm := math.sqrt(sum(float(v) ** 2 for v in q)))
-          and abs(norm - 1.0) < 1e-3)
-    if not ok:
+    values = [float(v) for v in q] if isinstance(q, list) and all(map(_is_number, q)) else []
+    norm = math.sqrt(sum(v * v for v in values)) if len(values) == 4 else math.nan
+    if not (math.isfinite(norm) and abs(norm - 1.0) < 1e-3):
         errors.append(f"imu.mount: expected {expected}, got {_describe(q)}")
         return None
-    x, y, z, w = (float(v) / norm for v in q)
+    x, y, z, w = (v / norm for v in values)
     return (x, y, z, w)
 
 
 def _decoupling(table: object, errors: list[str]) -> tuple[tuple[float, ...], ...] | None:
     """The optional [decoupling] table: matrix = 6 rows of 12 finite numbers."""
-    if table is None:
-        return None
-    if not isinstance(table, dict):
-        errors.append(f"decoupling: expected a table, got {_describe(table)}")
-        return None
-    for key in table:
-        if key != "matrix":
-            errors.append(f"decoupling.{key}: unknown key (known: matrix)")
-    m = table.get("matrix")
     expected = f"6 rows of {N_CHANNELS} finite numbers (wrench N per branch force N)"
+    m = _single_key_table(table, "decoupling", "matrix", expected, errors)
     if m is None:
-        errors.append(f"decoupling.matrix: missing, expected {expected}")
         return None
     if not isinstance(m, list) or len(m) != 6:
         errors.append(f"decoupling.matrix: expected {expected}, got {_describe(m)}")

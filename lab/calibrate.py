@@ -521,26 +521,35 @@ def fit(model: SensorModel, data: Aligned, sel: npt.NDArray[np.bool_], mount0: F
     # and the residuals' correlation (both sides are low-passed: fewer independent samples).
     sigma_v = res.std(axis=0)
     n_eff = _effective_fraction(res / sigma_v) * len(v)
-    cols = []
+    cols = []  # (n, 12) derivative of the scaled residuals per dense parameter
     step = 1e-6
     for k in range(n_rot):
         d = np.zeros(3)
         d[k] = step
         df = (fde_forces(model, _rotated(mount0, theta + d), a, al) - forces) / step
-        cols.append((df * g / sigma_v).ravel())
+        cols.append(df * g / sigma_v)
     if fit_lag:
         h = 1e-5
-        cols.append(((volts(lag + h) - volts(lag - h)) / (2 * h) / sigma_v).ravel())
+        cols.append((volts(lag + h) - volts(lag - h)) / (2 * h) / sigma_v)
     n = len(v)
     nc = len(cols)
-    jac = np.zeros((n * N_CHANNELS, nc + 2 * N_CHANNELS))
-    for k, c in enumerate(cols):
-        jac[:, k] = c
-    rows = np.arange(n)[:, None] * N_CHANNELS + np.arange(N_CHANNELS)[None, :]
-    for ch in range(N_CHANNELS):
-        jac[rows[:, ch], nc + ch] = forces[:, ch] / sigma_v[ch]
-        jac[rows[:, ch], nc + N_CHANNELS + ch] = 1.0 / sigma_v[ch]
-    cov = np.linalg.pinv(jac.T @ jac) * (n / max(n_eff, 1.0))
+    # J^T J block by block (J itself would be 12 n x (nc + 24): gigabytes for an hour):
+    # dense parameters, then per channel its gain and its offset.
+    size = nc + 2 * N_CHANNELS
+    jtj = np.zeros((size, size))
+    fs = forces / sigma_v
+    inv = 1.0 / sigma_v
+    for i in range(nc):
+        for j in range(nc):
+            jtj[i, j] = float((cols[i] * cols[j]).sum())
+        jtj[i, nc:nc + N_CHANNELS] = (cols[i] * fs).sum(axis=0)
+        jtj[i, nc + N_CHANNELS:] = cols[i].sum(axis=0) * inv
+    jtj[nc:, :nc] = jtj[:nc, nc:].T
+    gi, oi = nc + np.arange(N_CHANNELS), nc + N_CHANNELS + np.arange(N_CHANNELS)
+    jtj[gi, gi] = (fs * fs).sum(axis=0)
+    jtj[oi, oi] = n * inv * inv
+    jtj[gi, oi] = jtj[oi, gi] = fs.sum(axis=0) * inv
+    cov = np.linalg.pinv(jtj) * (n / max(n_eff, 1.0))
     sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     rot_sigma = float(np.linalg.norm(sig[:n_rot])) if n_rot else 0.0
     fc = forces - forces.mean(axis=0)
@@ -722,9 +731,9 @@ def plot(result: Result, path: str | Path) -> Path:
     ax2.set_ylim(top=top * 8.0)  # room for the legend above the bars
     ax2.set_ylabel("held-out force residual\nRMS vs FDE(IMU), N")
     ax2.set_xticks(x, names)
-    ax2.legend(fontsize=8, ncol=2, loc="upper center", title=(f"eq. 39 specific force {result.before.specific_force_pct:.2f}"
-                                  f" -> {result.after.specific_force_pct:.2f} %"),
-               title_fontsize=8)
+    title = (f"eq. 39 specific force {result.before.specific_force_pct:.2f} -> "
+             f"{result.after.specific_force_pct:.2f} %")
+    ax2.legend(fontsize=8, ncol=2, loc="upper center", title=title, title_fontsize=8)
     fig.tight_layout()
     p = Path(path)
     fig.savefig(p, dpi=80)
