@@ -62,7 +62,7 @@ from decoder.metrics import error_percent
 from decoder.model import SensorModel
 from lab.inputs import LabInputError, Run, open_run
 from recording import reader
-from wire.messages import TOPIC_DECODED, TOPIC_FORCES, TOPIC_IMU
+from wire.messages import TOPIC_FORCES, TOPIC_IMU
 
 F64 = npt.NDArray[np.float64]
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
@@ -597,11 +597,12 @@ def fit_decoupling(model: SensorModel, newtons: F64, mount: F64, acc: F64,
 
 # --- the whole job --------------------------------------------------------------------
 
-def calibrate(path: str | Path, *, holdout: float = 0.3, bandwidth_hz: float | None = None,
+def calibrate(path: str | Path | Run, *, holdout: float = 0.3, bandwidth_hz: float | None = None,
               order: int = 2, time_offset_s: float | None = None, fit_mount: bool = True,
               decoupling: bool = False, preset: str | None = None,
               progress: Callable[[float, float], None] | None = None) -> Result:
-    """Fit a calibration to the recording at `path` (see the module docstring)."""
+    """Fit a calibration to the recording at `path`, or to a Run already opened with
+    raw/forces and raw/imu (see the module docstring)."""
     if not 0.05 <= holdout <= 0.9:
         raise ValueError(f"holdout: expected a fraction in [0.05, 0.9], got {holdout!r}")
     steps = 5.0
@@ -611,7 +612,9 @@ def calibrate(path: str | Path, *, holdout: float = 0.3, bandwidth_hz: float | N
             progress(k, steps)
 
     step(0)
-    run = open_run(path, need=[TOPIC_FORCES, TOPIC_IMU], want=[TOPIC_DECODED], preset=preset)
+    run = (path if isinstance(path, Run)
+           else open_run(path, need=[TOPIC_FORCES, TOPIC_IMU], preset=preset))
+    _check_dc_coupled(run)
     model = run.model
     if run.config.sensor.gravity is not None:
         model = SensorModel(mass=model.mass, half_edge=model.half_edge,
@@ -695,6 +698,21 @@ def calibrate(path: str | Path, *, holdout: float = 0.3, bandwidth_hz: float | N
                   eval_samples=int(held.sum()), bandwidth_hz=bw,
                   imu_rate_hz=data.imu_rate_hz, time_offset_s=data.time_offset_s,
                   offset_confidence=data.offset_confidence, warnings=warnings)
+
+
+def _check_dc_coupled(run: Run) -> None:
+    """The fit needs the static part of the forces (gravity turning in the pedestal frame):
+    an AC-coupled chain has removed it. Only the simulator's URL says so."""
+    url = run.config.acquire.daq
+    if url.startswith("sim://") and run.is_sim:
+        from config.urls import parse
+        from daq.sim import OPTIONS, SCHEME, USAGE
+
+        o = parse(url, SCHEME, OPTIONS, USAGE).options
+        if o["ac"] and math.isfinite(o["tau"]):
+            raise LabInputError(f"{run.path}: AC-coupled force chain ({url}): calibrate "
+                                "needs a DC-coupled recording (ac=false); AC coupling is "
+                                "not supported yet")
 
 
 def write(result: Result, path: str | Path) -> Path:

@@ -86,6 +86,19 @@ def test_fit_recovers_gains_mount_and_time_offset(result: cal.Result) -> None:
     assert not result.warnings
 
 
+def test_imu_time_offset_is_found(recording: Path) -> None:
+    """IMU stamps 7.3 ms late (a USB latency, a filter delay the IMU does not report):
+    the correlation finds it to a force sample, the fit to a small fraction of one."""
+    run = open_run(recording, need=[TOPIC_FORCES, TOPIC_IMU])
+    run.topics[TOPIC_IMU].arrays["sample_mono_ns"] += 7_300_000
+    r = cal.calibrate(run)
+    assert abs(r.time_offset_s - 7.3e-3) < 0.05e-3, r.time_offset_s
+    assert r.offset_confidence > 0.99
+    assert np.all(np.abs(r.calibration.scale_n_per_v - NOMINAL_N_PER_V)
+                  < SIGMAS * r.sensitivity_sigma)
+    assert _angle_deg(r.mount, MOUNT) < SIGMAS * r.mount_sigma_deg
+
+
 def test_offsets_carry_the_imus_accelerometer_bias(result: cal.Result) -> None:
     """The true offsets are 0; a constant IMU accelerometer bias b (IMU frame) is a
     constant wrench m R(mount) b that the offsets absorb: o = -(forward @ wrench) / s."""
@@ -204,6 +217,15 @@ def test_bad_input_one_line_errors(recording: Path, daemon_recordings: Recording
         assert code == 2 and text in err, (argv, err)
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
         assert not (tmp_path / "x.toml").exists()
+
+
+def test_ac_coupled_recording_is_refused(recording: Path) -> None:
+    """The fit needs the static forces (gravity turning in the pedestal frame), which an
+    AC-coupled chain removes: a recording whose stored sim:// source says ac=true."""
+    run = open_run(recording, need=[TOPIC_FORCES, TOPIC_IMU])
+    run.config.acquire.daq = DAQ.replace("ac=false", "ac=true")
+    with pytest.raises(cal.LabInputError, match=r"AC-coupled force chain.*ac=false"):
+        cal.calibrate(run)
 
 
 def test_wrong_preset_is_flagged(recording: Path, tmp_path: Path) -> None:
