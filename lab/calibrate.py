@@ -9,13 +9,14 @@ branch forces `F = forward @ wrench`. The recorded volts of channel i are
 
     v_i(k) = g_i F_i(k; M) + o_i,      g_i = 1 / s_i,
 
-linear in (g_i, o_i) for a given M: the fit is a variable projection, a 3-parameter
-nonlinear least squares over the mount's small rotation, with the 24 per-channel values
-solved in closed form at every step.
+linear in (g_i, o_i) for a given M: the fit is a variable projection, a nonlinear least
+squares over the mount's small rotation (3) and the IMU's time offset (1), with the 24
+per-channel values solved in closed form at every step.
 
-Alignment. IMU times are mapped onto the force sample clock through CLOCK_MONOTONIC, and
-their residual offset is found by cross-correlating the gyro with the decoded body rate
-(decoder/clock_offset.py). The volts are taken at the IMU's sample times and passed
+Alignment. IMU times are mapped onto the force sample clock through CLOCK_MONOTONIC; their
+remaining offset is found by cross-correlating the volts with the FDE forces of the IMU's
+motion (`estimate_time_offset`), then refined inside the fit, jointly with the mount. The
+volts are taken at the IMU's sample times and passed
 through the IMU's own low-pass (a Butterworth of its bandwidth, run at its rate), so both
 sides of the fit are filtered alike; the gyro is differentiated by a 4th-order central
 difference (1.5e-4 relative error at 5 Hz and 200 Hz).
@@ -338,13 +339,17 @@ def estimate_time_offset(t_imu: F64, acc: F64, gyro: F64, t_f: F64, volts: F64,
     step = float(np.median(np.diff(t_f)))
     half = max(1, round(max_lag_s / step))
     lags = np.arange(-half, half + 1) * step
-    rho = np.empty(len(lags))
+    per = np.empty((len(lags), N_CHANNELS))
     for k, lag in enumerate(lags):
         v = np.column_stack([np.interp(t - lag, t_f, volts[:, c]) for c in range(N_CHANNELS)])
         vc = _lowpass(v, bandwidth_hz, order, rate)[ok]
         vc = vc - vc.mean(axis=0)
         den = np.sqrt((vc * vc).sum(axis=0) * (rc * rc).sum(axis=0))
-        rho[k] = float(np.mean(np.abs((vc * rc).sum(axis=0)) / np.maximum(den, 1e-300)))
+        per[k] = np.abs((vc * rc).sum(axis=0)) / np.maximum(den, 1e-300)
+    live = per.max(axis=0) >= MIN_CORRELATION  # a dead channel only adds noise
+    if not live.any():
+        return math.nan, 0.0
+    rho = per[:, live].mean(axis=1)
     k = int(np.argmax(rho))
     if k == 0 or k == len(lags) - 1:
         return math.nan, 0.0  # at the edge of the search: not found
@@ -446,6 +451,14 @@ def _channel_fits(volts: F64, forces: F64) -> tuple[F64, F64, F64]:
     return g, o, volts - forces * g - o
 
 
+def _correlation(volts: F64, forces: F64) -> F64:
+    """(12,) per-channel correlation of the volts with the FDE forces."""
+    fc = forces - forces.mean(axis=0)
+    vc = volts - volts.mean(axis=0)
+    den = np.sqrt((fc * fc).sum(axis=0) * (vc * vc).sum(axis=0))
+    return np.asarray((fc * vc).sum(axis=0) / np.maximum(den, 1e-300), dtype=float)
+
+
 def _rotated(mount0: F64, theta: F64) -> F64:
     return np.asarray(quat_ops.normalize(quat_ops.multiply(quat_ops.from_rotvec(theta),
                                                            mount0)), dtype=float)
@@ -489,7 +502,12 @@ def fit(model: SensorModel, data: Aligned, sel: npt.NDArray[np.bool_], mount0: F
 
     a, al = data.acc[sel], data.alpha[sel]
     v0 = data.volts[sel]
-    scale = np.std(v0, axis=0) + 1e-12  # channels weigh alike whatever their gain
+    # Channels weigh alike whatever their gain; one that does not follow its FDE force at
+    # the starting mount (dead, disconnected) is left out of the mount and the lag.
+    scale = np.std(v0, axis=0) + 1e-12
+    live = _correlation(v0, fde_forces(model, mount0, a, al)) >= MIN_CORRELATION
+    if not live.any():
+        live[:] = True
     n_rot = 3 if fit_mount else 0
 
     def unpack(x: F64) -> tuple[F64, float]:
@@ -503,7 +521,7 @@ def fit(model: SensorModel, data: Aligned, sel: npt.NDArray[np.bool_], mount0: F
     def residual(x: F64) -> F64:
         theta, lag = unpack(x)
         _, _, res = _channel_fits(volts(lag), fde_forces(model, _rotated(mount0, theta), a, al))
-        return np.asarray((res / scale).ravel(), dtype=float)
+        return np.asarray((res[:, live] / scale[live]).ravel(), dtype=float)
 
     x = np.zeros(n_rot + (1 if fit_lag else 0))
     if len(x):
@@ -552,9 +570,7 @@ def fit(model: SensorModel, data: Aligned, sel: npt.NDArray[np.bool_], mount0: F
     cov = np.linalg.pinv(jtj) * (n / max(n_eff, 1.0))
     sig = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     rot_sigma = float(np.linalg.norm(sig[:n_rot])) if n_rot else 0.0
-    fc = forces - forces.mean(axis=0)
-    vc = v - v.mean(axis=0)
-    corr = (fc * vc).sum(axis=0) / np.sqrt((fc * fc).sum(axis=0) * (vc * vc).sum(axis=0))
+    corr = _correlation(v, forces)
     return Fit(gain=g, offset_v=o, mount=mount, gain_sigma=sig[nc:nc + N_CHANNELS],
                offset_sigma=sig[nc + N_CHANNELS:], rot_sigma_rad=rot_sigma,
                correlation=np.asarray(corr, dtype=float), lag_s=lag,
@@ -562,18 +578,27 @@ def fit(model: SensorModel, data: Aligned, sel: npt.NDArray[np.bool_], mount0: F
 
 
 def errors(model: SensorModel, newtons: F64, mount: F64, acc: F64, alpha: F64,
-           decoupling: F64 | None = None) -> Errors:
-    """Held-out errors of forces `newtons` (N, 12) against the IMU's motion."""
+           decoupling: F64 | None = None,
+           healthy: npt.NDArray[np.bool_] | None = None) -> Errors:
+    """Held-out errors of forces `newtons` (N, 12) against the IMU's motion. With some
+    channels not `healthy`, the wrench comes from the others in least squares through
+    the FDE (as the decoder carries on without a failed channel), and the force RMS is
+    theirs."""
     ref_w = reference_wrench(model, mount, acc, alpha)
     ref_f = ref_w @ model.forward.T
-    k = model.equilibrium if decoupling is None else decoupling
-    w = newtons @ k.T
+    h = np.ones(N_CHANNELS, dtype=bool) if healthy is None else healthy
+    if decoupling is not None:
+        w = newtons @ decoupling.T
+    elif h.all():
+        w = newtons @ model.equilibrium.T  # eqs. 1-2: what the decoder's outputs are
+    else:
+        w = newtons[:, h] @ np.linalg.pinv(model.forward[h]).T
     inv_m, inv_e = model.wrench_to_motion()
     per_channel = np.sqrt(np.mean((newtons - ref_f) ** 2, axis=0))
     return Errors(
         specific_force_pct=error_percent(w[:, :3] * inv_m, ref_w[:, :3] * inv_m),
         eps_body_pct=error_percent(w[:, 3:] * inv_e, ref_w[:, 3:] * inv_e),
-        force_rms_n=float(np.sqrt(np.mean((newtons - ref_f) ** 2))),
+        force_rms_n=float(np.sqrt(np.mean((newtons - ref_f)[:, h] ** 2))),
         channel_rms_n=tuple(float(x) for x in per_channel))
 
 
@@ -651,6 +676,8 @@ def calibrate(path: str | Path | Run, *, holdout: float = 0.3, bandwidth_hz: flo
             gain[i] = 1.0 / prior.scale_n_per_v[i]
             offset[i] = prior.offset_v[i]
     sens = 1.0 / gain
+    kept = f.correlation < MIN_CORRELATION
+    sens[kept] = prior.scale_n_per_v[kept]  # exactly the recorded values
     change = np.abs(sens / prior.scale_n_per_v - 1.0)
     if change.max() > MAX_PLAUSIBLE_CHANGE:
         warnings.append(f"sensitivities change by up to {100 * change.max():.0f} % "
@@ -664,15 +691,16 @@ def calibrate(path: str | Path | Run, *, holdout: float = 0.3, bandwidth_hz: flo
     hv = data.volts[held]
     newtons_after = (hv - offset) * sens
     a, al = data.acc[held], data.alpha[held]
-    before = errors(model, data.newtons[held], mount0, a, al)
-    after = errors(model, newtons_after, f.mount, a, al)
+    healthy = f.correlation >= MIN_CORRELATION
+    before = errors(model, data.newtons[held], mount0, a, al, healthy=healthy)
+    after = errors(model, newtons_after, f.mount, a, al, healthy=healthy)
     step(4)
     matrix: F64 | None = None
     after_dec: Errors | None = None
     if decoupling:
         fit_newtons = (data.volts[sel] - offset) * sens
         matrix = fit_decoupling(model, fit_newtons, f.mount, data.acc[sel], data.alpha[sel])
-        after_dec = errors(model, newtons_after, f.mount, a, al, matrix)
+        after_dec = errors(model, newtons_after, f.mount, a, al, matrix, healthy)
     meta: dict[str, Any] = {
         "fitted_by": "sixaxis calibrate",
         "fitted_from": str(run.path),

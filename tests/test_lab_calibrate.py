@@ -99,6 +99,23 @@ def test_imu_time_offset_is_found(recording: Path) -> None:
     assert _angle_deg(r.mount, MOUNT) < SIGMAS * r.mount_sigma_deg
 
 
+def test_dead_channel_keeps_its_calibration_and_spoils_nothing(recording: Path) -> None:
+    """Channel 3 reads only amplifier noise (a broken cable, like sim://...&dead=3): it
+    keeps its recorded values with a warning, and the other 11, the mount and the held-out
+    errors (the wrench from the healthy channels) are as good as without it."""
+    run = open_run(recording, need=[TOPIC_FORCES, TOPIC_IMU])
+    volts = run.topics[TOPIC_FORCES].arrays["volts"]
+    volts[:, 3] = OFFSETS_V[3] + np.random.default_rng(7).normal(0.0, 2e-4, len(volts))
+    r = cal.calibrate(run)
+    assert len(r.warnings) == 1 and "channel f4" in r.warnings[0]
+    assert r.calibration.scale_n_per_v[3] == pytest.approx(r.prior.scale_n_per_v[3], rel=1e-12)
+    ok = np.arange(12) != 3
+    sens = r.calibration.scale_n_per_v[ok]
+    assert np.all(np.abs(sens - NOMINAL_N_PER_V) < SIGMAS * r.sensitivity_sigma[ok])
+    assert _angle_deg(r.mount, MOUNT) < SIGMAS * r.mount_sigma_deg
+    assert r.after.specific_force_pct < 1.0 and r.after.force_rms_n < 0.005
+
+
 def test_offsets_carry_the_imus_accelerometer_bias(result: cal.Result) -> None:
     """The true offsets are 0; a constant IMU accelerometer bias b (IMU frame) is a
     constant wrench m R(mount) b that the offsets absorb: o = -(forward @ wrench) / s."""
