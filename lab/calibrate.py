@@ -676,7 +676,7 @@ def calibrate(path: str | Path | Run, *, holdout: float = 0.3, bandwidth_hz: flo
             gain[i] = 1.0 / prior.scale_n_per_v[i]
             offset[i] = prior.offset_v[i]
     sens = 1.0 / gain
-    kept = f.correlation < MIN_CORRELATION
+    kept = ~((f.correlation >= MIN_CORRELATION) & (f.gain > 0))
     sens[kept] = prior.scale_n_per_v[kept]  # exactly the recorded values
     change = np.abs(sens / prior.scale_n_per_v - 1.0)
     if change.max() > MAX_PLAUSIBLE_CHANGE:
@@ -691,7 +691,7 @@ def calibrate(path: str | Path | Run, *, holdout: float = 0.3, bandwidth_hz: flo
     hv = data.volts[held]
     newtons_after = (hv - offset) * sens
     a, al = data.acc[held], data.alpha[held]
-    healthy = f.correlation >= MIN_CORRELATION
+    healthy = ~kept
     before = errors(model, data.newtons[held], mount0, a, al, healthy=healthy)
     after = errors(model, newtons_after, f.mount, a, al, healthy=healthy)
     step(4)
