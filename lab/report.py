@@ -31,11 +31,12 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import numpy.typing as npt
@@ -545,3 +546,55 @@ def _offset_text(off: dict[str, Any]) -> str:
     if off["sim_true_s"] is not None:
         text += f"; the simulator's true offset {off['sim_true_s'] * 1e3:+.3f} ms"
     return text
+
+
+def default_output(path: Path) -> Path:
+    """REC.report/ beside the recording (sixaxis-...Z.mcap -> sixaxis-...Z.report/)."""
+    return path.with_suffix(".report")
+
+
+def run_report(path: Path, out_dir: Path | None = None, *, preset: str | None = None,
+               plots: bool = True, quiet: bool = False, out: TextIO = sys.stdout,
+               err: TextIO = sys.stderr) -> int:
+    """The `sixaxis report` command: build, write, print. Exit code 0, or 1 with one line
+    on `err` for a recording it cannot use."""
+    from lab.plots import PlotsUnavailable
+    from lab.progress import Progress
+
+    target = out_dir or default_output(path)
+    bar = Progress("report", total=STEPS + (1 if plots else 0), unit="steps", stream=err,
+                   enabled=not quiet)
+    try:
+        report = build(path, preset=preset, progress=bar.update)
+        if target.exists() and not target.is_dir():
+            raise LabInputError(f"{target}: exists and is not a folder (-o DIR)")
+        written: list[Path] = []
+        note = None
+        if plots:
+            try:
+                from lab.figures import write_all
+
+                written = write_all(report, target)
+            except PlotsUnavailable as exc:
+                note = str(exc)
+            bar.update(STEPS + 1)
+        else:
+            note = "plots skipped: --no-plots"
+        report.data["plots"] = {"files": [p.name for p in written], "skipped": note}
+        if note:
+            report.lines.append(f"  {note}")
+        else:
+            report.lines.append(f"  plots: {', '.join(p.name for p in written)}")
+        files = report.write(target)
+    except LabInputError as exc:
+        bar.close()
+        print(f"sixaxis report: {exc}", file=err)
+        return 1
+    except OSError as exc:
+        bar.close()
+        print(f"sixaxis report: {target}: cannot write: {exc.strerror or exc}", file=err)
+        return 1
+    bar.close()
+    print("\n".join(report.lines), file=out)
+    print(f"  written: {', '.join(str(p) for p in [*files, *written])}", file=out)
+    return 0
