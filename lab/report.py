@@ -41,6 +41,8 @@ from typing import Any, TextIO
 import numpy as np
 import numpy.typing as npt
 
+import decoder
+from decoder import quaternion as quat_ops
 from lab.inputs import LabInputError, Run, open_run
 from wire.messages import TOPIC_DECODED, TOPIC_FORCES, TOPIC_IMU
 
@@ -264,7 +266,6 @@ def build(path: str | Path, preset: str | None = None,
     mount = np.asarray(svc.imu_mount, dtype=float)
 
     # -- IMU: times, frame, offset ----------------------------------------------------
-    from decoder import quaternion as quat_ops
     from decoder.clock_offset import ClockOffsetEstimator
 
     imu = run[TOPIC_IMU]
@@ -354,31 +355,26 @@ def build(path: str | Path, preset: str | None = None,
     step(4)
 
     # -- branch forces against the FDE of the reference motion -------------------------
-    from decoder import forward_forces
-
     if truth is not None:
         ref_name = "truth"
-        forces_ref = forward_forces(run.model, truth.acc, truth.eps, truth.quat)
+        forces_ref = decoder.forward_forces(svc.model, truth.acc, truth.eps, truth.quat)
     else:
         ref_name = "decoded"
-        forces_ref = forward_forces(run.model, dec["acc"][di], dec["eps"][di], dec["quat"][di])
+        forces_ref = decoder.forward_forces(svc.model, dec["acc"][di], dec["eps"][di],
+                                            dec["quat"][di])
     tare = None
     if cfg.tare_seconds > 0:
         # the decoder subtracted these offsets from the forces before decoding
-        import decoder as dec_lib
-
-        n_tare = max(1, int(round(cfg.tare_seconds * rate)))
-        tare = dec_lib.tare(svc.model, newtons[:n_tare])
+        n_tare = max(1, round(cfg.tare_seconds * rate))
+        tare = decoder.tare(svc.model, newtons[:n_tare])
         forces = forces - tare
     ferr = force_error_percent(forces, forces_ref)
     step(5)
 
     # -- decoding time ----------------------------------------------------------------
-    import decoder as dec_lib
-
     fused = svc.attitude == "fused"
     t0_stream = f_idx.min() / rate
-    imu_in = dec_lib.ImuInput(t_imu_raw - applied - t0_stream, gyro_imu, acc_imu,
+    imu_in = decoder.ImuInput(t_imu_raw - applied - t0_stream, gyro_imu, acc_imu,
                               mag_imu if np.isfinite(mag_imu).all() else None)
     kw: dict[str, Any] = dict(method=svc.method, tare=tare, leak_hz=svc.leak_hz,
                               attitude=svc.attitude, imu=imu_in if fused else None,
@@ -387,10 +383,10 @@ def build(path: str | Path, preset: str | None = None,
     order_f = np.argsort(f_idx, kind="stable")
     all_forces = newtons[order_f]
     # compile or load the numba kernels first: that is start-up, not decoding time
-    dec_lib.decode(svc.model, all_forces[: min(len(all_forces), 400)], rate,
+    decoder.decode(svc.model, all_forces[: min(len(all_forces), 400)], rate,
                    **{**kw, "imu": None})
     c0 = time.perf_counter()
-    fresh = dec_lib.decode(svc.model, all_forces, rate, **kw)
+    fresh = decoder.decode(svc.model, all_forces, rate, **kw)
     decode_s = time.perf_counter() - c0
     from decoder.metrics import relative_difference
 
@@ -418,8 +414,8 @@ def build(path: str | Path, preset: str | None = None,
         "schema": SCHEMA,
         "recording": {
             "path": str(run.path), "duration_s": duration, "rate_hz": rate,
-            "force_samples": int(len(f_idx)), "decoded_samples": int(len(dec.sample_index)),
-            "compared_samples": int(len(idx)), "imu_samples": int(len(imu.sample_index)),
+            "force_samples": len(f_idx), "decoded_samples": len(dec.sample_index),
+            "compared_samples": len(idx), "imu_samples": len(imu.sample_index),
             "imu_rate_hz": imu_rate, "simulated": truth is not None,
             "preset": preset or run.config.sensor.preset, "method": svc.method,
             "attitude": svc.attitude,
@@ -434,7 +430,7 @@ def build(path: str | Path, preset: str | None = None,
             "da_percent": _finite(da), "da_axes_percent": _axes(da_ax),
             "de_percent": _finite(de), "de_axes_percent": _axes(de_ax),
             "bandwidth_hz": cfg.imu_bandwidth_hz, "samples_a": int(valid_a.sum()),
-            "samples_e": int(valid_e.sum()), "samples_total": int(len(t_imu)),
+            "samples_e": int(valid_e.sum()), "samples_total": len(t_imu),
             "gyro_clipped_fraction": float(gyro_clip.mean()),
             "acc_clipped_fraction": float(acc_clip.mean()),
         },
@@ -498,8 +494,9 @@ def summary_lines(d: dict[str, Any]) -> list[str]:
         "    rate/Hz   δf1max/%  δf1min/%  δa/%      δe/%      t/s",
         f"    {t4['rate_hz']:<9g} {t4['df1max_percent']:<9.3g} {t4['df1min_percent']:<9.3g} "
         f"{_pct(t4['da_percent']):<9} {_pct(t4['de_percent']):<9} {t4['t_s']:.3g}",
-        f"    (δa, δe: eq. 39 against the reference IMU, pedestal frame, at its {vi['bandwidth_hz']:g}"
-        f" Hz bandwidth; δf1: branch 1 against the FDE of the {bf['reference']} motion"
+        "    (δa, δe: eq. 39 against the reference IMU, pedestal frame, at its "
+        f"{vi['bandwidth_hz']:g} Hz bandwidth; δf1: branch 1 against the FDE of the "
+        f"{bf['reference']} motion"
         + (" (no truth: FDE of the decoded motion)" if bf["reference"] == "decoded" else "")
         + ")",
         "",
@@ -539,8 +536,8 @@ def summary_lines(d: dict[str, Any]) -> list[str]:
 
 def _offset_text(off: dict[str, Any]) -> str:
     est = off["estimate_s"]
-    text = ("no estimate" if est is None else
-            f"{est * 1e3:+.3f} ms by cross-correlation (confidence {100 * off['confidence']:.0f} %)")
+    text = ("no estimate" if est is None else f"{est * 1e3:+.3f} ms by cross-correlation "
+            f"(confidence {100 * off['confidence']:.0f} %)")
     text += (f"; applied {off['applied_s'] * 1e3:+.3f} ms"
              f" ({'the estimate' if off['source'] == 'estimate' else 'decoder.imu_offset_ms'})")
     if off["sim_true_s"] is not None:

@@ -240,7 +240,8 @@ def test_report_finds_an_injected_offset_and_uses_the_mount(
     # rotated back and re-aligned in time, the IMU gives the same figures as unmounted
     assert d["vs_imu"]["da_percent"] == pytest.approx(base["da_percent"], abs=0.02)
     assert d["vs_imu"]["de_percent"] == pytest.approx(base["de_percent"], abs=0.02)
-    assert "+7.0" in out and "30 deg" in out and d["plots"]["skipped"] == "plots skipped: --no-plots"
+    assert "+7.0" in out and "30 deg" in out
+    assert d["plots"]["skipped"] == "plots skipped: --no-plots"
     # the same data with the mount left out of the configuration: a 30 deg error shows
     unmounted = _copy(rec, tmp_path / "unmounted.mcap", imu=_mounted_and_late)
     rc, _, err = _report(capsys, str(unmounted), "-o", str(tmp_path / "u"), "--no-plots", "-q")
