@@ -56,6 +56,7 @@ OFFSET_WINDOW_S = 60.0  # the cross-correlation uses at most the last this many 
 OFFSET_MAX_LAG_S = 0.05
 OFFSET_MIN_CONFIDENCE = 0.9  # below it the configured decoder.imu_offset_ms is used
 CLIP_SHARE = 0.01  # an axis whose peak value holds on > 1 % of samples is clipping there
+ACC_RANGE_FLOOR = 2 * 9.80665  # no IMU accelerometer has a range below 2 g
 AXES = ("x", "y", "z")
 
 
@@ -145,15 +146,16 @@ def _central_difference(t: F64, x: F64) -> F64:
     return out
 
 
-def _clipped(x: F64) -> BoolA:
+def _clipped(x: F64, floor: float) -> BoolA:
     """Samples (N,) where any axis sits at its peak value, on axes that hold their peak
-    on more than CLIP_SHARE of the samples (a sensor's range limit, as in
-    decoder.clock_offset)."""
+    on more than CLIP_SHARE of the samples and whose peak is at least `floor` (a
+    sensor's range limit, found as decoder.clock_offset does; the floor keeps a
+    quantised signal at rest from looking clipped)."""
     if len(x) == 0:
         return np.zeros(0, dtype=bool)
     peak = np.nanmax(np.abs(x), axis=0)
     at = np.abs(x) >= peak * (1 - 1e-3)
-    clipping = at.mean(axis=0) > CLIP_SHARE
+    clipping = (at.mean(axis=0) > CLIP_SHARE) & (peak >= floor)
     out: BoolA = (at & clipping).any(axis=1)
     return out
 
@@ -311,8 +313,12 @@ def build(path: str | Path, preset: str | None = None,
     eps_dec = _central_difference(t_imu, w_dec)
     eps_imu = _central_difference(t_imu, gyro_p)
     edge = (t_imu >= t_force[0] + EDGE_S) & (t_imu <= t_force[-1] - EDGE_S)
-    gyro_clip = _clipped(gyro_raw_inside)
-    acc_clip = _clipped(acc_raw_inside)
+    # The gyro's range is configured (decoder.imu_model / imu_gyro_range_dps): samples
+    # past the share of it the fused filter trusts are left out, as the filter does.
+    ac = svc.attitude_config
+    gyro_limit = ac.gyro_range_margin * math.radians(ac.gyro_range_dps)
+    gyro_clip = (np.abs(gyro_raw_inside) >= gyro_limit).any(axis=1)
+    acc_clip = _clipped(acc_raw_inside, ACC_RANGE_FLOOR)
     near_clip = gyro_clip.copy()
     near_clip[1:] |= gyro_clip[:-1]
     near_clip[:-1] |= gyro_clip[1:]

@@ -310,4 +310,8 @@ def test_report_bad_input_is_one_line_and_exit_1(
     assert "--preset 'nope': unknown sensor preset" in line and "paper-sim" in line
     line = _one_line_error(*_report(capsys, str(tmp_path / "absent.mcap"), "-q"))
     assert "absent.mcap: no such file" in line
+    (tmp_path / "file").write_text("")
+    line = _one_line_error(*_report(capsys, str(rec), "-q", "--no-plots",
+                                    "-o", str(tmp_path / "file")))
+    assert f"{tmp_path / 'file'}: exists and is not a folder" in line
     assert not any((tmp_path / x).exists() for x in "abcd")  # nothing written on error
