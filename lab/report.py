@@ -52,6 +52,8 @@ BoolA = npt.NDArray[np.bool_]
 
 SCHEMA = "sixaxis.report/1"
 EDGE_S = 0.1  # left out at both ends: filter start, the decoder's first and last samples
+DECODE_RUNS = 5  # the decode is timed this many times at most (median) ...
+DECODE_BUDGET_S = 1.0  # ... while the runs so far took less than this
 OFFSET_WINDOW_S = 60.0  # the cross-correlation uses at most the last this many seconds
 OFFSET_MAX_LAG_S = 0.05
 OFFSET_MIN_CONFIDENCE = 0.9  # below it the configured decoder.imu_offset_ms is used
@@ -242,7 +244,9 @@ def build(path: str | Path, preset: str | None = None,
 
     `progress(done)` is called after each of the STEPS steps."""
     step = progress or (lambda _done: None)
+    r0 = time.perf_counter()
     run = open_run(path, need=[TOPIC_FORCES, TOPIC_IMU, TOPIC_DECODED], preset=preset)
+    read_s = time.perf_counter() - r0
     step(1)
     dec = run[TOPIC_DECODED]
     for name in ("specific_force", "eps_body"):
@@ -391,9 +395,13 @@ def build(path: str | Path, preset: str | None = None,
     # compile or load the numba kernels first: that is start-up, not decoding time
     decoder.decode(svc.model, all_forces[: min(len(all_forces), 400)], rate,
                    **{**kw, "imu": None})
-    c0 = time.perf_counter()
-    fresh = decoder.decode(svc.model, all_forces, rate, **kw)
-    decode_s = time.perf_counter() - c0
+    # a loaded machine is noisy: the median of up to DECODE_RUNS runs within ~1 s
+    times: list[float] = []
+    while len(times) < DECODE_RUNS and (not times or sum(times) < DECODE_BUDGET_S):
+        c0 = time.perf_counter()
+        fresh = decoder.decode(svc.model, all_forces, rate, **kw)
+        times.append(time.perf_counter() - c0)
+    decode_s = float(np.median(times))
     from decoder.metrics import relative_difference
 
     pos = np.searchsorted(f_idx[order_f], idx)
@@ -450,7 +458,8 @@ def build(path: str | Path, preset: str | None = None,
             "tare_applied": tare is not None,
         },
         "decode_time": {
-            "seconds": decode_s, "duration_s": duration, "ratio": decode_s / duration,
+            "seconds": decode_s, "runs": len(times), "duration_s": duration,
+            "ratio": decode_s / duration, "read_s": read_s,
             "samples_per_s": len(all_forces) / decode_s if decode_s > 0 else None,
             "fresh_vs_recorded": _finite(fresh_diff),
         },
@@ -527,7 +536,8 @@ def summary_lines(d: dict[str, Any]) -> list[str]:
         f"{bf['min_percent'][worst]:+.3g} .. {bf['max_percent'][worst]:+.3g} % "
         "(of each branch's force range)",
         f"  decoding: {dt['seconds']:.3g} s for {dt['duration_s']:.3g} s of data "
-        f"(ratio {dt['ratio']:.3g}, {_pct(dt['samples_per_s'])} samples/s); a fresh decode "
+        f"(ratio {dt['ratio']:.3g}, {_pct(dt['samples_per_s'])} samples/s, median of "
+        f"{dt['runs']}; reading the file took {dt['read_s']:.3g} s); the fresh decode "
         f"differs from the recorded one by {_pct(dt['fresh_vs_recorded'])} (relative)",
         f"  IMU time offset: {_offset_text(off)}",
         f"  IMU mount (IMU -> pedestal): [{', '.join(f'{v:.4g}' for v in mt['quat_xyzw'])}] "
