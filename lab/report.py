@@ -226,6 +226,11 @@ def _finite(x: float | None) -> float | None:
     return float(x)
 
 
+def _rms(diff: F64) -> float | None:
+    """RMS over samples of the error vector's length."""
+    return _finite(float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))) if len(diff) else None
+
+
 def _axes(values: list[float]) -> dict[str, float | None]:
     return {a: _finite(v) for a, v in zip(AXES, values, strict=True)}
 
@@ -354,6 +359,7 @@ def build(path: str | Path, preset: str | None = None,
         vs_truth = {
             "df_body_percent": _finite(df_b), "df_body_axes_percent": _axes(df_b_ax),
             "de_body_percent": _finite(de_b), "de_body_axes_percent": _axes(de_b_ax),
+            "df_body_rms": _rms(sf - f_true), "de_body_rms": _rms(eb - e_true),
             "da_percent": _finite(dag), "da_axes_percent": _axes(dag_ax),
             "de_percent": _finite(deg), "de_axes_percent": _axes(deg_ax),
             "tilt_rms_deg": float(np.sqrt(np.mean(tilt**2))), "tilt_max_deg": float(tilt.max()),
@@ -443,6 +449,8 @@ def build(path: str | Path, preset: str | None = None,
         "vs_imu": {
             "da_percent": _finite(da), "da_axes_percent": _axes(da_ax),
             "de_percent": _finite(de), "de_axes_percent": _axes(de_ax),
+            "da_rms": _rms(sf_dec[valid_a] - acc_p[valid_a]),
+            "de_rms": _rms(eps_dec[valid_e] - eps_imu[valid_e]),
             "bandwidth_hz": cfg.imu_bandwidth_hz, "samples_a": int(valid_a.sum()),
             "samples_e": int(valid_e.sum()), "samples_total": len(t_imu),
             "gyro_clipped_fraction": float(gyro_clip.mean()),
@@ -519,6 +527,7 @@ def summary_lines(d: dict[str, Any]) -> list[str]:
         f"y {_pct(vi['da_axes_percent']['y'])}, z {_pct(vi['da_axes_percent']['z'])}), "
         f"δe {_pct(vi['de_percent'])} % (x {_pct(vi['de_axes_percent']['x'])}, "
         f"y {_pct(vi['de_axes_percent']['y'])}, z {_pct(vi['de_axes_percent']['z'])}); "
+        f"RMS {_pct(vi['da_rms'])} m/s^2 and {_pct(vi['de_rms'])} rad/s^2; "
         f"{vi['samples_a']} and {vi['samples_e']} of {vi['samples_total']} IMU samples used "
         f"(gyro clipped on {100 * vi['gyro_clipped_fraction']:.0f} %)",
     ]
@@ -526,7 +535,8 @@ def summary_lines(d: dict[str, Any]) -> list[str]:
     if vt is not None:
         lines.append(
             f"  vs truth (full rate): body frame specific force {_pct(vt['df_body_percent'])} %, "
-            f"angular acceleration {_pct(vt['de_body_percent'])} %; ground frame δa "
+            f"angular acceleration {_pct(vt['de_body_percent'])} % (RMS "
+            f"{_pct(vt['df_body_rms'])} m/s^2, {_pct(vt['de_body_rms'])} rad/s^2); ground frame δa "
             f"{_pct(vt['da_percent'])} %, δe {_pct(vt['de_percent'])} %; tilt RMS "
             f"{vt['tilt_rms_deg']:.2g} deg, yaw RMS {vt['yaw_rms_deg']:.2g} deg")
     worst = int(np.argmax(np.maximum(np.abs(bf["max_percent"]), np.abs(bf["min_percent"]))))

@@ -123,6 +123,11 @@ def test_report_figures_of_merit_on_a_simulated_recording(default_report: dict[s
     # and its noise dominate δa; the gyro's derivative is good to its resolution
     assert 0.02 < vi["da_percent"] < 1.0
     assert vi["de_percent"] < 0.3
+    # in absolute terms: the IMU's errors (docs/imu.md) bound the differences. Bias up to
+    # 0.007 g and 0.002 g noise per axis: at most 0.124 m/s^2 RMS over 3 axes; its gyro
+    # noise (0.05 deg/s) through the central difference at 200 Hz: 0.21 rad/s^2 RMS
+    assert vi["da_rms"] < 0.13
+    assert 0.15 < vi["de_rms"] < 0.3
     for k in ("x", "y", "z"):
         assert vi["da_axes_percent"][k] < 1.5 and vi["de_axes_percent"][k] < 0.5
     # the paper's gyro range (300 deg/s) is far below this motion's 945 deg/s: most gyro
@@ -131,6 +136,8 @@ def test_report_figures_of_merit_on_a_simulated_recording(default_report: dict[s
     assert vi["samples_e"] > 100 and vi["samples_a"] > 0.9 * vi["samples_total"]
     # against the truth: the self-check's body-frame figures (README: 0.02 % / 0.08 %)
     assert vt is not None and vt["df_body_percent"] < 0.05 and vt["de_body_percent"] < 0.2
+    # the noise floor per sample (README: 0.0016 m/s^2, 0.11 rad/s^2 per axis)
+    assert vt["df_body_rms"] < 0.004 and vt["de_body_rms"] < 0.3
     # the IMU reference agrees with the truth where it is usable: δe within 0.1 % of it
     assert abs(vi["de_percent"] - vt["de_body_percent"]) < 0.1
     # branch 1 against the FDE of the true motion: the amplifier noise only (0.2 mV is
