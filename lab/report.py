@@ -322,6 +322,10 @@ def build(path: str | Path, preset: str | None = None,
     eps_dec = _central_difference(t_imu, w_dec)
     eps_imu = _central_difference(t_imu, gyro_p)
     edge = (t_imu >= t_force[0] + EDGE_S) & (t_imu <= t_force[-1] - EDGE_S)
+    # across a hole in the decoded samples the interpolation invents data, and the
+    # filter needs EDGE_S to forget it
+    for g in np.flatnonzero(np.diff(t_force) > 1.5 / rate):
+        edge &= ~((t_imu > t_force[g] - 2.0 / imu_rate) & (t_imu < t_force[g + 1] + EDGE_S))
     # The gyro's range is configured (decoder.imu_model / imu_gyro_range_dps): samples
     # past the share of it the fused filter trusts are left out, as the filter does.
     ac = svc.attitude_config

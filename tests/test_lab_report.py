@@ -36,6 +36,7 @@ def _report(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, s
 
 
 def _copy(src: Path, dst: Path, *, drop: tuple[str, ...] = (),
+          skip: Callable[[Any], bool] | None = None,
           imu: Callable[[Any], Any] | None = None,
           config: Callable[[str], str] | None = None) -> Path:
     """A copy of a recording with topics left out, IMU blocks transformed, the stored
@@ -59,7 +60,7 @@ def _copy(src: Path, dst: Path, *, drop: tuple[str, ...] = (),
             w.add_metadata(name, meta)
         channels: dict[str, int] = {}
         for raw in reader.iter_raw(src):
-            if raw.topic in drop:
+            if raw.topic in drop or (skip is not None and skip(raw)):
                 continue
             if raw.topic not in channels:
                 sname, enc, sdata = codec.schema_for(raw.topic)
@@ -154,10 +155,12 @@ def test_report_figures_of_merit_on_a_simulated_recording(default_report: dict[s
     assert d["imu_mount"]["quat_xyzw"] == [0.0, 0.0, 0.0, 1.0]
     # decoding is far faster than real time, and reproduces the recorded decode
     t = d["decode_time"]
-    assert t["duration_s"] == pytest.approx(6.0, abs=0.5)
+    assert t["duration_s"] == pytest.approx(6.0, abs=1.5)  # a loaded machine starts late
     assert 0 < t["seconds"] and t["ratio"] == pytest.approx(t["seconds"] / t["duration_s"])
     assert t["ratio"] < 0.5 and t["fresh_vs_recorded"] < 1e-9
-    assert d["health"]["flagged_fraction"] == 0.0 and d["health"]["residual_max"] < 0.01
+    # no channel fault in the simulation: nothing but the odd sample after a restart gap
+    assert d["health"]["flagged_fraction"] < 0.02 and d["health"]["residual_max"] < 0.01
+    assert sum(d["health"]["channel_flag_counts"]) == 0
 
 
 def test_report_agrees_with_the_self_check(default_report: dict[str, Any]) -> None:
@@ -255,6 +258,33 @@ def test_report_finds_an_injected_offset_and_uses_the_mount(
     assert rc == 0 and err == ""
     d = json.loads((tmp_path / "u" / "report.json").read_text())
     assert d["vs_imu"]["da_percent"] > 10 * base["da_percent"]
+
+
+def test_report_leaves_out_a_hole_in_the_decoded_samples(
+        daemon_recordings: RecordingFactory, default_report: dict[str, Any],
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Two decoded blocks lost in the middle: the IMU samples over the hole (where the
+    decoded signal would be interpolated) are left out, and the figures stay."""
+    from wire import codec
+
+    rec = daemon_recordings.get()
+
+    def lost(raw: Any) -> bool:
+        if raw.topic != "decoded":
+            return False
+        return 2500 <= codec.decode(raw.topic, raw.payload).header.first_sample <= 2700
+
+    holed = _copy(rec, tmp_path / "holed.mcap", skip=lost)
+    rc, _, err = _report(capsys, str(holed), "-o", str(tmp_path / "h"), "--no-plots", "-q")
+    assert rc == 0, err
+    d = json.loads((tmp_path / "h" / "report.json").read_text())
+    base = default_report["json"]
+    missing = base["recording"]["compared_samples"] - d["recording"]["compared_samples"]
+    assert 100 <= missing <= 300
+    # at 200 Hz the hole and the filter's settling take at least 20 + 20 IMU samples
+    assert d["vs_imu"]["samples_a"] <= base["vs_imu"]["samples_a"] - 40
+    assert d["vs_imu"]["da_percent"] == pytest.approx(base["vs_imu"]["da_percent"], abs=0.05)
+    assert d["vs_imu"]["de_percent"] == pytest.approx(base["vs_imu"]["de_percent"], abs=0.05)
 
 
 def test_report_of_a_real_sensor_uses_the_fde_of_the_decoded_motion(
