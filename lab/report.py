@@ -523,9 +523,8 @@ def summary_lines(d: dict[str, Any]) -> list[str]:
         f"{_pct(t4['da_percent']):<9} {_pct(t4['de_percent']):<9} {t4['t_s']:.3g}",
         "    (δa, δe: eq. 39 against the reference IMU, pedestal frame, at its "
         f"{vi['bandwidth_hz']:g} Hz bandwidth; δf1: branch 1 against the FDE of the "
-        f"{bf['reference']} motion"
-        + (" (no truth: FDE of the decoded motion)" if bf["reference"] == "decoded" else "")
-        + ")",
+        + ("simulated truth)" if bf["reference"] == "truth" else
+           "decoded motion: not a simulation, no truth)"),
         "",
         f"  vs IMU: δa {_pct(vi['da_percent'])} % (x {_pct(vi['da_axes_percent']['x'])}, "
         f"y {_pct(vi['da_axes_percent']['y'])}, z {_pct(vi['da_axes_percent']['z'])}), "

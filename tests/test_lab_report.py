@@ -298,7 +298,7 @@ def test_report_of_a_real_sensor_uses_the_fde_of_the_decoded_motion(
     d = json.loads((tmp_path / "r" / "report.json").read_text())
     assert d["vs_truth"] is None and not d["recording"]["simulated"]
     assert d["branch_force"]["reference"] == "decoded" and d["imu_offset"]["sim_true_s"] is None
-    assert "FDE of the decoded motion" in out
+    assert "FDE of the decoded motion: not a simulation, no truth" in out
     # the decoded motion explains the forces up to what the 6 redundant equations see
     bf = d["branch_force"]
     assert 0 < bf["df1max_percent"] < 0.2 and -0.2 < bf["df1min_percent"] < 0
