@@ -82,7 +82,6 @@ class Progress:
             print(f"\r{self.label}: {bar}{text}\x1b[K", end="", file=self.stream, flush=True)
         else:
             print(f"{self.label}: {text}", file=self.stream, flush=True)
-            self._drawn = self.done >= self.total > 0  # the final state is shown: close() adds none
 
     def close(self) -> None:
         """Draw the final state (once) and end the terminal line."""

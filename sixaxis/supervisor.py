@@ -75,11 +75,16 @@ class Child:
     ends_run: bool = False  # a clean exit (code 0) ends the run: a finite source is done
 
 
+# The decode service compiles its kernels before READY: 27 s on a new installation of an
+# idle machine, over 60 s seen on a loaded one (cached afterwards: under 1 s).
+READY_TIMEOUT_S = 180.0
+
+
 class Supervisor:
     """Start, watch and stop the daemon's processes."""
 
     def __init__(
-        self, children: list[Child], ready_timeout_s: float = 60.0,
+        self, children: list[Child], ready_timeout_s: float = READY_TIMEOUT_S,
         restart_burst: int = RESTART_BURST, restart_interval_s: float = RESTART_INTERVAL_S,
         stop_timeout_s: float = STOP_TIMEOUT_S, restart_delay_s: float = 1.0,
     ) -> None:

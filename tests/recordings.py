@@ -13,6 +13,8 @@ from pathlib import Path
 
 from ports import free_ports
 
+from recording import reader
+
 
 class RecordingFactory:
     def __init__(self, root: Path) -> None:
@@ -52,8 +54,14 @@ class RecordingFactory:
              "--duration", str(duration_s)],
             capture_output=True, text=True, timeout=240 + 2 * duration_s)
         files = sorted((folder / "rec").glob("*.mcap"))
-        if proc.returncode not in (0, 3) or len(files) != 1:
-            raise RuntimeError(f"sixaxis run failed ({proc.returncode}), files {files}:\n"
+        # exit 3 is a self-check finding (e.g. an IMU sample late on a loaded machine): the
+        # file is still what the daemon wrote; a file without forces or decoded samples
+        # (a service not ready in time) is a failed run, said here rather than in the test
+        counts = reader.info(files[0]).message_counts if len(files) == 1 else {}
+        if (proc.returncode not in (0, 3) or len(files) != 1
+                or not counts.get("raw/forces") or not counts.get("decoded")):
+            raise RuntimeError(f"sixaxis run failed ({proc.returncode}), files {files}, "
+                               f"messages {counts}:\n"
                                f"{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
         self._made[key] = files[0]
         return files[0]
