@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -10,7 +11,7 @@ from typing import TYPE_CHECKING
 
 from recording.writer import Recorder
 from wire import bus, codec
-from wire.messages import TOPIC_STATUS, Header, Status, now_ns
+from wire.messages import TOPIC_STATUS, DecodedBlock, ForceBlock, Header, Status, now_ns
 
 if TYPE_CHECKING:
     from recording.catchup import CatchUp
@@ -46,6 +47,9 @@ class RecorderService:
         self.rejected = 0  # messages that did not decode: not recorded
         self.missed = 0  # upstream seq gaps seen by the subscriber
         self._events: list[tuple[str, str]] = []
+        # Worst delay from a force or decoded sample to its arrival here, over the status
+        # period (ns; -1: none): the last stage of the live line's lags (sixaxis/liveline.py).
+        self._lag_max_ns = -1
         recorder.on_status = self._on_status
         self.catchup = catchup  # recording.catchup: backlog catch-up, dedupe, gap records
         if catchup is not None:
@@ -61,6 +65,12 @@ class RecorderService:
         c["missed_upstream"] = self.missed
         if self.catchup is not None:
             c.update(self.catchup.counters)
+        if self._lag_max_ns >= 0:
+            c["lag_max_us"] = self._lag_max_ns // 1000
+        try:
+            c["disk_free_mb"] = shutil.disk_usage(self.recorder.directory).free // 2**20
+        except OSError:  # no folder yet, or the disk is gone: the status text says why
+            pass
         return c
 
     def _send_status(self, level: str, text: str) -> None:
@@ -112,6 +122,7 @@ class RecorderService:
                     next_status += self.status_period_s
                     level = "info" if self.recorder.healthy else "error"
                     self._send_status(level, self.status_text())
+                    self._lag_max_ns = -1
                     notify("WATCHDOG=1")
                     c = self.recorder.counters
                     notify(f"STATUS={c.written} messages recorded, {c.dropped} dropped")
@@ -127,6 +138,13 @@ class RecorderService:
             if self.rejected == 1 or self.rejected % 1000 == 0:
                 log.warning("not recorded (%d so far): %s: %s", self.rejected, rx.topic, rx.error)
             return
+        msg = rx.message
+        if isinstance(msg, ForceBlock | DecodedBlock):
+            h = msg.header
+            n = msg.volts.shape[0] if isinstance(msg, ForceBlock) else msg.acc.shape[0]
+            if n and h.rate_hz > 0:
+                lag = time.monotonic_ns() - h.sample_mono_ns(n - 1)
+                self._lag_max_ns = max(self._lag_max_ns, lag)
         if self.catchup is not None:  # writes it unless already written, fills holes
             self.catchup.admit(rx.topic, rx.payload, rx.message)
             return

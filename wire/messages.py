@@ -50,6 +50,11 @@ class Header:
     # sent it (set by wire.bus.Publisher), so a client can measure latency; -1 = not sent.
     publish_mono_ns: int = -1
 
+    def sample_mono_ns(self, i: int) -> int:
+        """CLOCK_MONOTONIC time of the block's sample `i` (docs/messages.md section 3.1);
+        `rate_hz` must be > 0. For latencies: now minus that of the last sample."""
+        return self.mono_ns + round(i * 1e9 / self.rate_hz)
+
 
 @dataclass
 class ForceBlock:

@@ -7,8 +7,12 @@ import logging
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sixaxis.commands._common import add_config_argument, load_config, stop_event_on_signals
+
+if TYPE_CHECKING:
+    from config.daemon import DaemonConfig
 
 NAME = "run"
 HELP = "run the whole daemon: acquire, decode and record as supervised processes"
@@ -37,6 +41,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="stop after S seconds (default: run until SIGTERM / Ctrl-C)")
     parser.add_argument("--no-record", action="store_true", help="do not start the recorder")
     parser.add_argument("--quiet", action="store_true", help="no live lines on stdout")
+
+
+def _vertical(cfg: DaemonConfig) -> int:
+    """The ground axis of gravity, for the live line's yaw (x0 in the paper's frame)."""
+    from config.presets import load_model
+    from sixaxis.liveline import vertical_axis
+
+    if cfg.sensor.gravity is not None:
+        return vertical_axis(cfg.sensor.gravity)
+    return vertical_axis(load_model(cfg.sensor.preset).g)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -71,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     endpoints = [cfg.acquire.endpoint, cfg.decoder.endpoint]
     if cfg.recorder.status_endpoint and children[0].name == "record":
         endpoints.append(cfg.recorder.status_endpoint)
-    live = None if args.quiet else LiveView(endpoints)
+    live = None if args.quiet else LiveView(endpoints, vertical=_vertical(cfg))
     ok = sup.start()
     if ok:
         print(f"sixaxis: running ({', '.join(c.name for c in children)}); "
