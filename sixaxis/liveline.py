@@ -19,7 +19,7 @@ import os
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 import numpy.typing as npt
@@ -27,6 +27,9 @@ import numpy.typing as npt
 from decoder import health
 from sixaxis.decode import FLAG_AFTER_GAP, FLAG_RESET
 from wire.messages import DecodedBlock, ForceBlock, Gap, ImuBlock, Message, Status
+
+if TYPE_CHECKING:
+    from config.daemon import DaemonConfig
 
 F64 = npt.NDArray[np.float64]
 
@@ -62,6 +65,22 @@ def euler_deg(quat: F64, vertical: int = 0) -> tuple[float, float, float]:
 def vertical_axis(gravity: tuple[float, float, float] | list[float] | F64) -> int:
     """The ground axis gravity points along (its largest component)."""
     return int(np.argmax(np.abs(np.asarray(gravity, dtype=np.float64))))
+
+
+def config_vertical(cfg: DaemonConfig) -> int:
+    """The vertical axis of a daemon configuration's gravity (sensor.gravity or the
+    preset's)."""
+    from config.presets import load_model
+
+    if cfg.sensor.gravity is not None:
+        return vertical_axis(cfg.sensor.gravity)
+    return vertical_axis(load_model(cfg.sensor.preset).g)
+
+
+def config_endpoints(cfg: DaemonConfig) -> list[str]:
+    """The daemon's publishers: acquire, decode and the recorder's status (if any)."""
+    return [e for e in (cfg.acquire.endpoint, cfg.decoder.endpoint,
+                        cfg.recorder.status_endpoint) if e]
 
 
 @dataclass
@@ -262,12 +281,13 @@ def _worst(prev: int | None, msg: ForceBlock | DecodedBlock, n: int) -> int | No
 # -- the line ---------------------------------------------------------------------------
 
 def _num(x: float) -> str:
-    """About four significant digits, no exponent, in six columns (so lines align)."""
+    """A magnitude in about four significant digits, no exponent, in five columns (so the
+    lines align; 0.001 to 99999)."""
     if not math.isfinite(x):
-        return f"{'nan':>6}"
+        return f"{'nan':>5}"
     mag = abs(x)
     decimals = 3 if mag == 0.0 else max(0, min(3, 3 - math.floor(math.log10(mag))))
-    return f"{x:6.{decimals}f}"
+    return f"{x:5.{decimals}f}"
 
 
 def _ms(x: float | None) -> str:
@@ -320,7 +340,7 @@ def fit(fields: list[tuple[int, str]], width: int | None) -> str:
 
     Fields are taken by priority, and one that does not fit next to those already taken
     is left out (a shorter, lower one may still fit); the rest keep their display order.
-    A first field wider than the line is cut.
+    The first field taken is always kept, cut if the line is narrower.
     """
     if width is None:
         return SEP.join(text for _, text in fields)
@@ -328,7 +348,7 @@ def fit(fields: list[tuple[int, str]], width: int | None) -> str:
     used = 0
     for i in sorted(range(len(fields)), key=lambda i: fields[i][0]):
         need = len(fields[i][1]) + (len(SEP) if keep else 0)
-        if used + need <= width:
+        if used + need <= width or not keep:
             keep.add(i)
             used += need
     line = SEP.join(text for i, (_, text) in enumerate(fields) if i in keep)

@@ -7,12 +7,8 @@ import logging
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from sixaxis.commands._common import add_config_argument, load_config, stop_event_on_signals
-
-if TYPE_CHECKING:
-    from config.daemon import DaemonConfig
 
 NAME = "run"
 HELP = "run the whole daemon: acquire, decode and record as supervised processes"
@@ -43,21 +39,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no live lines on stdout")
 
 
-def _vertical(cfg: DaemonConfig) -> int:
-    """The ground axis of gravity, for the live line's yaw (x0 in the paper's frame)."""
-    from config.presets import load_model
-    from sixaxis.liveline import vertical_axis
-
-    if cfg.sensor.gravity is not None:
-        return vertical_axis(cfg.sensor.gravity)
-    return vertical_axis(load_model(cfg.sensor.preset).g)
-
-
 def run(args: argparse.Namespace) -> int:
     cfg = load_config(args)
     if cfg is None:
         return EXIT_CONFIG
     from sixaxis.live import LiveView
+    from sixaxis.liveline import config_vertical
     from sixaxis.selfcheck import report_recording
     from sixaxis.supervisor import Child, Supervisor
 
@@ -85,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     endpoints = [cfg.acquire.endpoint, cfg.decoder.endpoint]
     if cfg.recorder.status_endpoint and children[0].name == "record":
         endpoints.append(cfg.recorder.status_endpoint)
-    live = None if args.quiet else LiveView(endpoints, vertical=_vertical(cfg))
+    live = None if args.quiet else LiveView(endpoints, vertical=config_vertical(cfg))
     ok = sup.start()
     if ok:
         print(f"sixaxis: running ({', '.join(c.name for c in children)}); "

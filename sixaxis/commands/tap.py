@@ -9,12 +9,15 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import TextIO
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 
 from wire import bus, codec
 from wire.messages import DecodedBlock, ForceBlock, Gap, ImuBlock, Message, Status, ViewSample
+
+if TYPE_CHECKING:
+    from sixaxis.liveline import PeriodStats
 
 NAME = "tap"
 HELP = "print live values, message/sample rates and gaps of the bus, about once a second"
@@ -33,6 +36,16 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--latest", action="store_true",
                         help="keep only the newest message per topic (a slow terminal sees "
                              "fresh data; older ones are counted as superseded, not missed)")
+    parser.add_argument("--stats", type=float, nargs="?", const=1.0, default=None,
+                        metavar="PERIOD",
+                        help="instead of the per-topic report, one line every PERIOD seconds "
+                             "(default 1) with the statistics of `sixaxis run`'s live line over "
+                             "the last PERIOD s of samples: RMS and peak of |a| and |e|, "
+                             "attitude, channels, IMU, recorder, lags; without --endpoint it "
+                             "connects to the daemon's three publishers (of --config)")
+    parser.add_argument("--config", metavar="FILE", default=None,
+                        help="with --stats: the daemon configuration whose endpoints and "
+                             "gravity to use (default: the built-in one)")
     parser.add_argument("--keys", type=Path, default=None, metavar="DIR",
                         help="CurveZMQ: key directory made by `sixaxis keygen`")
     parser.add_argument("--client", default="client", metavar="NAME",
@@ -67,9 +80,11 @@ class TopicStats:
 class Tap:
     """The state behind the report: per-topic counts and the latest message of each."""
 
-    def __init__(self, sub: bus.Subscriber, out: TextIO) -> None:
+    def __init__(self, sub: bus.Subscriber, out: TextIO,
+                 period_stats: PeriodStats | None = None) -> None:
         self.sub = sub
         self.out = out
+        self.period_stats = period_stats  # --stats: the live line instead of the report
         self.stats: dict[str, TopicStats] = {}
         self.started = time.monotonic()
         self.last_report = self.started
@@ -81,6 +96,8 @@ class Tap:
             st.last_error = item.error or "?"
             return
         msg = item.message
+        if self.period_stats is not None:
+            self.period_stats.take(msg)
         st.messages += 1
         st.samples += _samples(msg)
         st.last = msg
@@ -94,6 +111,9 @@ class Tap:
         now = time.monotonic()
         dt = max(now - self.last_report, 1e-9)
         self.last_report = now
+        if self.period_stats is not None:
+            self._stats_line(now, dt)
+            return
         c = self.sub.counters
         lines = [f"--- {now - self.started:7.1f} s  received {c['received']}  "
                  f"decode errors {c['decode_errors'] + c['framing_errors']}"]
@@ -126,6 +146,18 @@ class Tap:
             st.events.clear()
         print("\n".join(lines), file=self.out, flush=True)
 
+    def _stats_line(self, now: float, dt: float) -> None:
+        from sixaxis.liveline import format_line, terminal_width
+
+        assert self.period_stats is not None
+        fields = self.period_stats.snapshot(now - self.started, dt, self.sub.missed)
+        width = terminal_width(self.out)
+        lines = [format_line(fields, width)]
+        lines += [f"        ! {p}" for p in self.period_stats.problems[-3:]]
+        self.period_stats.problems.clear()
+        print("\n".join(x if width is None else x[:width] for x in lines), file=self.out,
+              flush=True)
+
     @staticmethod
     def _age_ms(msg: Message | None) -> float | None:
         """How old the newest message shown was when published (same host clocks), ms."""
@@ -156,6 +188,21 @@ class Tap:
 
 def run(args: argparse.Namespace) -> int:
     endpoints: list[str] = args.endpoint or [bus.DEFAULT_ENDPOINT]
+    period_stats = None
+    if args.stats is not None:
+        if not args.stats > 0:
+            print(f"sixaxis tap: --stats: expected a period in seconds > 0, got {args.stats}",
+                  file=sys.stderr)
+            return 2
+        from sixaxis.commands._common import load_config
+        from sixaxis.liveline import PeriodStats, config_endpoints, config_vertical
+
+        cfg = load_config(args)
+        if cfg is None:
+            return 2
+        endpoints = args.endpoint or config_endpoints(cfg)
+        period_stats = PeriodStats(args.stats, config_vertical(cfg))
+        args.interval = args.stats
     curve = None if args.keys is None else bus.client_keys(args.keys, args.client)
     try:
         sub = bus.Subscriber(endpoints, topics=args.topic, curve=curve, latest=args.latest)
@@ -171,7 +218,7 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    tap = Tap(sub, sys.stdout)
+    tap = Tap(sub, sys.stdout, period_stats)
     print(f"tap: {', '.join(endpoints)}  topics: {', '.join(args.topic or ['all'])}",
           flush=True)
     end = None if args.duration is None else tap.started + args.duration
