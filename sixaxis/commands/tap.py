@@ -219,8 +219,12 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     tap = Tap(sub, sys.stdout, period_stats)
-    print(f"tap: {', '.join(endpoints)}  topics: {', '.join(args.topic or ['all'])}",
-          flush=True)
+    head = f"tap: {', '.join(endpoints)}  topics: {', '.join(args.topic or ['all'])}"
+    if period_stats is not None:  # the live line's rule: never wrap
+        from sixaxis.liveline import terminal_width
+
+        head = head[:terminal_width(sys.stdout) or len(head)]
+    print(head, flush=True)
     end = None if args.duration is None else tap.started + args.duration
     try:
         while not stop:
