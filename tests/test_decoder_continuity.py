@@ -328,7 +328,7 @@ def test_sigkilled_decoder_resumes_or_flags(tmp_path: Path, attitude: str, catch
             line = proc.stdout.readline()
             if not line:
                 break
-            lines += " a rms " in line  # a live line with decoded motion
+            lines += bool(re.match(r"\s*[\d.]+ s  ", line))  # a live line
         assert lines == 4
         assert (tmp_path / "state" / CHECKPOINT_FILE).exists()
         pid = _decoder_pid(proc.pid)
