@@ -187,12 +187,15 @@ class PeriodStats:
 
     def _keep(self, msg: DecodedBlock) -> None:
         """Keep the blocks that hold the newest period of samples (by sample index)."""
-        self.blocks.append(msg)
-        newest = self._newest()
         rate = msg.header.rate_hz
+        span = round(self.period_s * rate)
+        if self.blocks and (rate != self.blocks[-1].header.rate_hz
+                            or _end(msg) < self._newest() - span):
+            self.blocks.clear()  # a new acquisition (its indices start again) or rate
+        self.blocks.append(msg)
         if rate <= 0:
             return
-        start = newest - round(self.period_s * rate) + 1
+        start = self._newest() - span + 1
         while len(self.blocks) > 1 and _end(self.blocks[0]) < start:
             self.blocks.popleft()
 

@@ -63,6 +63,15 @@ def test_rms_and_peak_are_those_of_the_newest_period_of_samples() -> None:
     assert len(stats.blocks) <= 3  # older blocks are let go
 
 
+def test_a_new_acquisition_starts_a_new_window() -> None:
+    stats = liveline.PeriodStats(period_s=1.0)
+    stats.take(_decoded(50_000, np.full((1000, 3), 3.0), np.zeros((1000, 3))))
+    stats.take(_decoded(0, np.full((200, 3), 1.0), np.zeros((200, 3))))  # indices from 0
+    f = stats.snapshot(1.0, 1.0)
+    assert f.motion is not None and f.motion.samples == 200
+    assert f.motion.a_rms == pytest.approx(math.sqrt(3.0))
+
+
 def test_a_sine_period_gives_amplitude_over_root_two_whatever_the_phase() -> None:
     t = np.arange(3000) / RATE
     for phase in (0.0, 0.7, 2.1):
