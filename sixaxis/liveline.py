@@ -35,6 +35,9 @@ F64 = npt.NDArray[np.float64]
 
 # Flag bits the decode service adds to decoder.health's (docs/messages.md section 3.5).
 _SERVICE_FLAGS = {FLAG_AFTER_GAP: "after-gap", FLAG_RESET: "reset"}
+# A channel implicated in this fraction of a period's samples is not ok (the decode
+# service's verdict, decoder.health.channel_ok).
+CHANNEL_MIN_FRACTION = 0.01
 _RECORDING_TO = "recording to "  # the recorder's periodic status text (recording/service.py)
 
 
@@ -215,8 +218,8 @@ class PeriodStats:
         last: DecodedBlock | None = None
         row = -1
         for b in self.blocks:
-            idx = b.header.first_sample + np.arange(b.acc.shape[0])
-            keep = (idx >= start) & (idx <= newest)
+            first = b.header.first_sample
+            keep = slice(max(0, start - first), max(0, newest - first + 1))
             acc.append(b.acc[keep])
             eps.append(b.eps[keep])
             flags.append(b.flags[keep])
@@ -237,7 +240,7 @@ class PeriodStats:
             if last.attitude_sigma is not None and np.isfinite(last.attitude_sigma[row]).all():
                 tilt, yaw = np.degrees(last.attitude_sigma[row])
                 f.sigma_deg = (float(tilt), float(yaw))
-            ok = np.array(health.channel_ok(flags), dtype=bool)
+            ok = _channels_ok(flags)
             if len(self.channel_mask) == ok.size:
                 ok &= np.array(self.channel_mask, dtype=bool)
             f.channels_ok, f.channels = int(ok.sum()), int(ok.size)
@@ -266,6 +269,15 @@ class PeriodStats:
         f.lag_dec_ms = None if self._lag_dec is None else self._lag_dec / 1e6
         self._lag_acq = self._lag_dec = None
         return f
+
+
+def _channels_ok(flags: npt.NDArray[np.uint32]) -> npt.NDArray[np.bool_]:
+    """`decoder.health.channel_ok` of a period's flags, looking only at the samples that
+    implicate a channel (few, where a period may hold 200,000 samples)."""
+    bits = np.uint32(((1 << health.N_CHANNELS) - 1) << health.FLAG_CHANNEL_SHIFT)
+    counts = health.channels_flagged(flags[(flags & bits) != 0]).sum(axis=0)
+    ok: npt.NDArray[np.bool_] = counts < CHANNEL_MIN_FRACTION * max(flags.size, 1)
+    return ok
 
 
 def _end(b: DecodedBlock) -> int:
