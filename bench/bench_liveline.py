@@ -53,7 +53,7 @@ def _numpy_rms_peak(acc: np.ndarray, eps: np.ndarray) -> list[float]:
 
 
 def _line(stats: liveline.PeriodStats) -> str:
-    return liveline.format_line(stats.snapshot(1.0, 1.0), 80)
+    return liveline.format_line(stats.snapshot(1.0), 80)
 
 
 def main() -> None:

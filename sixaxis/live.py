@@ -24,7 +24,6 @@ class LiveView:
         self.out = out
         self.stats = PeriodStats(period_s, vertical)
         self.started = time.monotonic()
-        self.last_tick = self.started
 
     def poll(self, timeout: float) -> None:
         """Take every message waiting (the first wait up to `timeout` s)."""
@@ -40,14 +39,13 @@ class LiveView:
     def tick(self) -> None:
         self.poll(0.0)
         now = time.monotonic()
-        fields = self.stats.snapshot(now - self.started, now - self.last_tick, self.sub.missed)
+        fields = self.stats.snapshot(now - self.started, self.sub.missed)
         width = terminal_width(self.out)
         print(format_line(fields, width), file=self.out, flush=True)
         for p in self.stats.problems[-3:]:
             line = f"        ! {p}"
             print(line if width is None else line[:width], file=self.out, flush=True)
         self.stats.problems.clear()
-        self.last_tick = now
 
     def close(self) -> None:
         self.sub.close()

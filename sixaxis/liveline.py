@@ -128,7 +128,7 @@ class LineFields:
     channels_ok: int | None = None
     channels: int = health.N_CHANNELS
     flags: list[str] = field(default_factory=list)
-    imu_rate_hz: float | None = None  # IMU samples received per second over the period
+    imu_rate_hz: float | None = None  # IMU samples per second of their own sample times
     imu_mode: int | None = None  # decoder: 1 IMU in use, 0 no-IMU mode
     imu_offset_ms: float | None = None  # decoder: IMU clock offset applied
     rec_file: str | None = None  # the recorder's current file (name), or its status text
@@ -154,7 +154,11 @@ class PeriodStats:
         self.decoded = 0
         self.imu = 0
         self.gaps = 0
-        self._imu_mark = 0  # IMU samples at the last snapshot
+        # IMU rate on the IMU's own sample times (delivery comes in bursts): the samples
+        # after `_imu_ref_ns` (the newest sample time at the last snapshot) up to the newest.
+        self._imu_ref_ns: int | None = None
+        self._imu_newest_ns: int | None = None
+        self._imu_count = 0
         self._lag_acq: int | None = None  # ns, worst since the last snapshot
         self._lag_dec: int | None = None
         self.channel_mask: list[bool] = []  # the decoder's channel_ok (mask and verdict)
@@ -175,6 +179,7 @@ class PeriodStats:
                 self._keep(msg)
         elif isinstance(msg, ImuBlock):
             self.imu += int(msg.acc.shape[0])
+            self._imu_times(msg)
         elif isinstance(msg, Gap):
             self.gaps += 1
         elif isinstance(msg, Status):
@@ -187,6 +192,34 @@ class PeriodStats:
                 self.recorder = msg  # the periodic status (events carry counters too)
             if msg.level != "info":
                 self.problems.append(f"{msg.component}: {msg.text}")
+
+    def _imu_times(self, msg: ImuBlock) -> None:
+        """Count the block's samples by their CLOCK_MONOTONIC times (`sample_mono_ns`, else
+        the header's time and rate, as the decode service does)."""
+        n = int(msg.acc.shape[0])
+        h = msg.header
+        if n == 0:
+            return
+        if msg.sample_mono_ns is not None and int(msg.sample_mono_ns[0]) >= 0:
+            first, last = int(msg.sample_mono_ns[0]), int(msg.sample_mono_ns[-1])
+        elif h.rate_hz > 0:
+            first, last = h.mono_ns, h.sample_mono_ns(n - 1)
+        else:
+            return
+        if self._imu_ref_ns is None:
+            self._imu_ref_ns, n = first, n - 1  # the first sample starts the span
+        self._imu_count += n
+        self._imu_newest_ns = last if self._imu_newest_ns is None else max(
+            self._imu_newest_ns, last)
+
+    def _imu_rate_hz(self) -> float:
+        """Samples per second of sample time since the last call."""
+        ref, newest = self._imu_ref_ns, self._imu_newest_ns
+        rate = 0.0
+        if ref is not None and newest is not None and newest > ref:
+            rate = self._imu_count / ((newest - ref) / 1e9)
+            self._imu_ref_ns, self._imu_count = newest, 0
+        return rate
 
     def _keep(self, msg: DecodedBlock) -> None:
         """Keep the blocks that hold the newest period of samples (by sample index)."""
@@ -228,9 +261,9 @@ class PeriodStats:
         return (np.concatenate(acc), np.concatenate(eps),
                 np.concatenate(flags).astype(np.uint32), last, row)
 
-    def snapshot(self, elapsed_s: float, interval_s: float, missed: int = 0) -> LineFields:
-        """The figures now; `interval_s` since the previous snapshot (for the IMU rate),
-        `missed` the subscriber's count of messages lost on the bus."""
+    def snapshot(self, elapsed_s: float, missed: int = 0) -> LineFields:
+        """The figures now (the lags and the IMU rate: since the previous snapshot);
+        `missed` is the subscriber's count of messages lost on the bus."""
         f = LineFields(elapsed_s=elapsed_s, raw=self.raw, decoded=self.decoded, imu=self.imu,
                        gaps=self.gaps + missed)
         acc, eps, flags, last, row = self.window()
@@ -248,8 +281,7 @@ class PeriodStats:
         elif self.channel_mask:
             f.channels_ok, f.channels = sum(self.channel_mask), len(self.channel_mask)
         if self.imu or self.decoder_counters:
-            f.imu_rate_hz = (self.imu - self._imu_mark) / interval_s if interval_s > 0 else None
-        self._imu_mark = self.imu
+            f.imu_rate_hz = self._imu_rate_hz()
         c = self.decoder_counters
         if "imu.mode" in c:
             f.imu_mode = c["imu.mode"]

@@ -50,7 +50,7 @@ def test_rms_and_peak_are_those_of_the_newest_period_of_samples() -> None:
     for n in sizes:
         stats.take(_decoded(first, acc[first:first + n], eps[first:first + n]))
         first += n
-    f = stats.snapshot(elapsed_s=3.0, interval_s=1.0)
+    f = stats.snapshot(elapsed_s=3.0)
     assert f.motion is not None
     a, e = acc[-1000:], eps[-1000:]
     ok = np.isfinite(a).all(axis=1)
@@ -67,7 +67,7 @@ def test_a_new_acquisition_starts_a_new_window() -> None:
     stats = liveline.PeriodStats(period_s=1.0)
     stats.take(_decoded(50_000, np.full((1000, 3), 3.0), np.zeros((1000, 3))))
     stats.take(_decoded(0, np.full((200, 3), 1.0), np.zeros((200, 3))))  # indices from 0
-    f = stats.snapshot(1.0, 1.0)
+    f = stats.snapshot(1.0)
     assert f.motion is not None and f.motion.samples == 200
     assert f.motion.a_rms == pytest.approx(math.sqrt(3.0))
 
@@ -80,7 +80,7 @@ def test_a_sine_period_gives_amplitude_over_root_two_whatever_the_phase() -> Non
         stats = liveline.PeriodStats(period_s=1.0)
         for k in range(0, 3000, 50):
             stats.take(_decoded(k, acc[k:k + 50], acc[k:k + 50] * 26.0))
-            f = stats.snapshot(k / RATE, 0.05)
+            f = stats.snapshot(k / RATE)
             if k >= 1000:
                 assert f.motion is not None
                 assert f.motion.a_rms == pytest.approx(19.7 / math.sqrt(2), rel=1e-9)
@@ -128,9 +128,11 @@ def test_snapshot_attitude_sigma_channels_imu_recorder_and_lags() -> None:
     stats.take(m.ForceBlock(_header(0, mono, mono + round((n - 1) * 1e6) + 7_000_000),
                             np.zeros((n, 12)), np.ones(12), np.zeros(12),
                             np.zeros((n, 12), bool)))
-    stats.take(m.ImuBlock(_header(0), np.zeros(100, np.int64), np.full(100, -1, np.int64),
-                          np.zeros((100, 3)), np.zeros((100, 3)), np.zeros((100, 4)),
-                          np.zeros(100)))
+    imu_times = mono + 5_000_000 * np.arange(120)  # 200 Hz on the IMU's own sample times
+    for k in (0, 60):  # delivered in two bursts, whenever: the rate is the device's
+        stats.take(m.ImuBlock(_header(0), np.zeros(60, np.int64), np.full(60, -1, np.int64),
+                              np.zeros((60, 3)), np.zeros((60, 3)), np.zeros((60, 4)),
+                              np.zeros(60), sample_mono_ns=imu_times[k:k + 60]))
     mask = [True] * 12
     mask[10] = False  # the decoder masked channel 11
     stats.take(m.Status(_header(-1), "warning", "decoder", "running",
@@ -138,7 +140,7 @@ def test_snapshot_attitude_sigma_channels_imu_recorder_and_lags() -> None:
     stats.take(m.Status(_header(-1), "info", "recorder", "recording to /r/sixaxis-x.mcap",
                         {"disk_free_mb": 2048, "lag_max_us": 45_500}))
     stats.take(m.Gap(_header(0), "raw/forces", 10, "test"))
-    f = stats.snapshot(elapsed_s=2.0, interval_s=0.5, missed=2)
+    f = stats.snapshot(elapsed_s=2.0, missed=2)
     assert f.attitude_deg == pytest.approx((0.0, 0.0, 40.0), abs=1e-9)
     assert f.sigma_deg == pytest.approx((0.5, 2.0))
     assert (f.channels_ok, f.channels) == (10, 12)  # ch3 by its flags, ch11 by the mask
@@ -148,7 +150,7 @@ def test_snapshot_attitude_sigma_channels_imu_recorder_and_lags() -> None:
     assert f.rec_file == "sixaxis-x.mcap" and f.disk_free_gb == pytest.approx(2.0)
     assert f.lag_acq_ms == pytest.approx(7.0) and f.lag_dec_ms == pytest.approx(40.0)
     assert f.lag_rec_ms == pytest.approx(45.5)
-    assert (f.raw, f.decoded, f.imu, f.gaps) == (n, n, 100, 3)
+    assert (f.raw, f.decoded, f.imu, f.gaps) == (n, n, 120, 3)
     assert stats.problems == ["decoder: running"]
     line = liveline.format_line(f, None)
     for part in ("rpy   +0.0  +0.0  +40.0 deg sd 0.50/2.00", "ch ok 10/12 [residual dead ch3",
@@ -156,7 +158,7 @@ def test_snapshot_attitude_sigma_channels_imu_recorder_and_lags() -> None:
                  "rec sixaxis-x.mcap 2.0 GB free", "gaps 3"):
         assert part in line, (part, line)
     # the next period: lags of what came since only, the IMU rate from the new samples
-    g = stats.snapshot(elapsed_s=3.0, interval_s=1.0)
+    g = stats.snapshot(elapsed_s=3.0)
     assert g.lag_acq_ms is None and g.lag_dec_ms is None and g.imu_rate_hz == 0.0
 
 

@@ -112,7 +112,7 @@ class Tap:
         dt = max(now - self.last_report, 1e-9)
         self.last_report = now
         if self.period_stats is not None:
-            self._stats_line(now, dt)
+            self._stats_line(now)
             return
         c = self.sub.counters
         lines = [f"--- {now - self.started:7.1f} s  received {c['received']}  "
@@ -146,11 +146,11 @@ class Tap:
             st.events.clear()
         print("\n".join(lines), file=self.out, flush=True)
 
-    def _stats_line(self, now: float, dt: float) -> None:
+    def _stats_line(self, now: float) -> None:
         from sixaxis.liveline import format_line, terminal_width
 
         assert self.period_stats is not None
-        fields = self.period_stats.snapshot(now - self.started, dt, self.sub.missed)
+        fields = self.period_stats.snapshot(now - self.started, self.sub.missed)
         width = terminal_width(self.out)
         lines = [format_line(fields, width)]
         lines += [f"        ! {p}" for p in self.period_stats.problems[-3:]]
