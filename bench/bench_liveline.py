@@ -12,12 +12,10 @@ statistic costs), so that the figure says what the line adds.
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
-from collections.abc import Callable
 from functools import partial
 
 import numpy as np
+from bench_decode import median_time  # run as a script: bench/ is on sys.path
 
 from sixaxis import liveline
 from wire import messages as m
@@ -33,15 +31,6 @@ def _blocks(rate: int) -> list[m.DecodedBlock]:
                                   np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.zeros((n, 3)),
                                   np.zeros((n, 6)), np.zeros(n, np.uint32)))
     return out
-
-
-def _median_s(fn: Callable[[], object], repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def _numpy_rms_peak(acc: np.ndarray, eps: np.ndarray) -> list[float]:
@@ -69,8 +58,8 @@ def main() -> None:
             stats.take(b)
         acc = np.concatenate([b.acc for b in blocks[-10:]])
         eps = np.concatenate([b.eps for b in blocks[-10:]])
-        line = _median_s(partial(_line, stats), args.repeats)
-        base = _median_s(partial(_numpy_rms_peak, acc, eps), args.repeats)
+        line = median_time(partial(_line, stats), args.repeats)
+        base = median_time(partial(_numpy_rms_peak, acc, eps), args.repeats)
         print(f"| {rate} Hz | {line * 1e3:.2f} ms | {base * 1e3:.2f} ms | {line / base:.1f} |")
 
 
