@@ -44,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     if cfg is None:
         return EXIT_CONFIG
     from sixaxis.live import LiveView
+    from sixaxis.liveline import config_vertical
     from sixaxis.selfcheck import report_recording
     from sixaxis.supervisor import Child, Supervisor
 
@@ -71,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     endpoints = [cfg.acquire.endpoint, cfg.decoder.endpoint]
     if cfg.recorder.status_endpoint and children[0].name == "record":
         endpoints.append(cfg.recorder.status_endpoint)
-    live = None if args.quiet else LiveView(endpoints)
+    live = None if args.quiet else LiveView(endpoints, vertical=config_vertical(cfg))
     ok = sup.start()
     if ok:
         print(f"sixaxis: running ({', '.join(c.name for c in children)}); "
