@@ -118,6 +118,19 @@ class ServiceSection:
     stop_timeout_s: float = 15.0  # per service, like the units' TimeoutStopSec
 
 
+@dataclass
+class FoxgloveSection:
+    """The Foxglove bridge (`sixaxis foxglove`; docs/foxglove.md)."""
+
+    enabled: bool = False  # `sixaxis run` starts the bridge too
+    # The Foxglove WebSocket protocol has no authentication: a non-loopback host needs
+    # allow_remote = true (or tunnel the loopback port over SSH, docs/foxglove.md).
+    host: str = "127.0.0.1"
+    port: int = 8765  # the Foxglove app's default
+    allow_remote: bool = False
+    max_rate_hz: float = 1000.0  # per-sample channels are decimated above this rate
+
+
 def state_directory(cfg: DaemonConfig) -> Path:
     """The absolute folder of the state files (service.state_dir, resolved).
 
@@ -139,6 +152,7 @@ class DaemonConfig:
     recorder: RecorderSection = field(default_factory=RecorderSection)
     bus: BusSection = field(default_factory=BusSection)
     service: ServiceSection = field(default_factory=ServiceSection)
+    foxglove: FoxgloveSection = field(default_factory=FoxgloveSection)
     path: str = "<defaults>"  # where it was loaded from
 
     def to_toml(self) -> str:
@@ -249,6 +263,7 @@ def _decoder_checks(d: DecoderSection, errors: list[str]) -> None:
 def _semantic_checks(cfg: DaemonConfig, errors: list[str]) -> None:
     """Range checks that the types alone do not express."""
     _decoder_checks(cfg.decoder, errors)
+    check_foxglove(cfg.foxglove, errors)
     if cfg.decoder.method not in ("default", "paper"):
         errors.append(f"decoder.method: expected 'default' or 'paper', got {cfg.decoder.method!r}")
     if cfg.decoder.leak_hz < 0:
@@ -299,6 +314,24 @@ def _semantic_checks(cfg: DaemonConfig, errors: list[str]) -> None:
             "decoder.endpoint: must differ from acquire.endpoint, both are "
             f"{cfg.acquire.endpoint!r}"
         )
+
+
+def check_foxglove(fx: FoxgloveSection, errors: list[str]) -> None:
+    """The bridge's address and rate; a remote address only when asked for explicitly
+    (also run by `sixaxis foxglove` on its command-line overrides)."""
+    from wire import bus
+
+    if not 0 <= fx.port <= 65535:
+        errors.append(f"foxglove.port: expected a port number in [0, 65535], got {fx.port!r}")
+    if not fx.host or any(c in fx.host for c in "/ []"):
+        errors.append(f"foxglove.host: expected a host name or IP address, got {fx.host!r}")
+    elif not fx.allow_remote and not bus.is_loopback_endpoint(f"tcp://{fx.host}:{fx.port}"):
+        errors.append(f"foxglove.host: expected a loopback address (the Foxglove WebSocket "
+                      f"protocol has no authentication: set foxglove.allow_remote = true to "
+                      f"serve other hosts, or tunnel over SSH), got {fx.host!r}")
+    if not (math.isfinite(fx.max_rate_hz) and 0 < fx.max_rate_hz <= 10_000):
+        errors.append(f"foxglove.max_rate_hz: expected a number in (0, 10000] (Hz), "
+                      f"got {fx.max_rate_hz!r}")
 
 
 def _endpoint_problem(ep: str) -> str | None:

@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from config.daemon import ConfigError, DaemonConfig, from_dict
 from decoder.model import SensorModel
-from decoder.simulate import Motion
+from decoder.simulate import Motion, Scenario
 from recording import reader
 from wire.messages import TOPIC_DECODED, TOPIC_FORCES, TOPIC_IMU
 
@@ -74,19 +74,29 @@ class Run:
     def sim_truth(self, sample_index: npt.NDArray[np.int64] | None = None) -> Motion | None:
         """The simulated motion at the force sample indices (or at `sample_index`), or
         None when the recording is not of the sim:// source."""
-        if not self.is_sim:
+        scenario = sim_scenario(self.config)
+        if scenario is None:
             return None
-        from config.urls import parse
-        from daq.sim import OPTIONS, SCHEME, USAGE
-        from decoder.simulate import SCENARIOS, simulate
+        from decoder.simulate import simulate
 
-        url = parse(self.config.acquire.daq, SCHEME, OPTIONS, USAGE)
-        scenario = SCENARIOS[url.target].delayed(url.options["rest_s"])
         idx = self[TOPIC_FORCES].sample_index if sample_index is None else sample_index
         n = int(idx.max()) + 1 if idx.size else 0
         m = simulate(scenario, self.rate_hz, n / self.rate_hz)
         return Motion(t=m.t[idx], acc=m.acc[idx], eps=m.eps[idx], quat=m.quat[idx],
                       body_rate=m.body_rate[idx])
+
+
+def sim_scenario(cfg: DaemonConfig) -> Scenario | None:
+    """The simulated motion of a configuration whose acquire.daq is `sim://` (else None):
+    its scenario, delayed by the URL's rest_s, on the force sample clock (t = index / rate)."""
+    if not cfg.acquire.daq.startswith("sim://"):
+        return None
+    from config.urls import parse
+    from daq.sim import OPTIONS, SCHEME, USAGE
+    from decoder.simulate import SCENARIOS
+
+    url = parse(cfg.acquire.daq, SCHEME, OPTIONS, USAGE)
+    return SCENARIOS[url.target].delayed(url.options["rest_s"])
 
 
 def _missing(path: Path, topic: str) -> str:
@@ -119,8 +129,8 @@ def open_run(path: str | Path, need: Iterable[str] = (TOPIC_FORCES,),
     model = _model_of(p, preset or cfg.sensor.preset, preset is not None)
     needed = list(dict.fromkeys(need))
     topics = list(dict.fromkeys([*needed, *want]))
-    try:
-        data = reader.load(p, topics=topics, allow_truncated=allow_truncated)
+    try:  # nothing asked for: no pass over the file (a tool that streams it itself)
+        data = reader.load(p, topics=topics, allow_truncated=allow_truncated) if topics else {}
     except reader.RecordingError as exc:
         raise LabInputError(str(exc).splitlines()[0]) from None
     for t in needed:

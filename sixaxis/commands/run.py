@@ -57,6 +57,14 @@ def run(args: argparse.Namespace) -> int:
     if cfg.recorder.enabled and not args.no_record:
         children.append(Child("record", [*base, "record", *cfg_args]))
     children.append(Child("decode", [*base, "decode", *cfg_args]))
+    if cfg.foxglove.enabled:  # [foxglove] enabled = true: the live bridge (docs/foxglove.md)
+        import importlib.util
+
+        if importlib.util.find_spec("foxglove") is None:
+            print("sixaxis run: foxglove.enabled = true needs the foxglove-sdk package: "
+                  "pip install 'sixaxis[foxglove]' (or set enabled = false)", file=sys.stderr)
+            return EXIT_CONFIG
+        children.append(Child("foxglove", [*base, "foxglove", *cfg_args]))
     # acquire waits for the subscribers started here (record, decode, the live view), so
     # that nothing it publishes is lost to ZeroMQ's slow joiner; it exits 0 only when a
     # finite source (a replay) is done, which ends the run.
@@ -76,7 +84,9 @@ def run(args: argparse.Namespace) -> int:
     if ok:
         print(f"sixaxis: running ({', '.join(c.name for c in children)}); "
               f"raw on {cfg.acquire.endpoint}, decoded on {cfg.decoder.endpoint}"
-              + (f", recording to {record_dir}/" if children[0].name == "record" else ""),
+              + (f", recording to {record_dir}/" if children[0].name == "record" else "")
+              + (f", Foxglove on ws://{cfg.foxglove.host}:{cfg.foxglove.port}"
+                 if cfg.foxglove.enabled else ""),
               flush=True)
         ok = sup.run(stop, args.duration, tick=live.tick if live else None)
     if live is not None:
