@@ -170,24 +170,26 @@ def up_rotation(gravity: Sequence[float]) -> tuple[float, float, float, float]:
 class Reference:
     """The truth of a simulated source, for the /reference and /error channels.
 
-    eq. 39 divides by the truth's range per axis: taken over `span_s` seconds from t = 0
-    (the export: the recording's length; the bridge: a fixed window), on the sample clock
-    of the first block (t = index / rate)."""
+    eq. 39 divides by the truth's range per axis: taken over `span_s` seconds from
+    `start_s` (the export: the recording's span; the bridge: its first minute), on the
+    sample clock (t = index / rate)."""
 
-    def __init__(self, scenario: Scenario, span_s: float) -> None:
+    def __init__(self, scenario: Scenario, span_s: float, start_s: float = 0.0) -> None:
         self.scenario = scenario
         self.span_s = span_s
+        self.start_s = start_s
         self._ranges: dict[float, tuple[F64, F64]] = {}
 
     def ranges(self, rate_hz: float) -> tuple[F64, F64]:
         """(acc range, eps range) per axis, 1 where the truth is constant (eq. 39)."""
         if rate_hz in self._ranges:
             return self._ranges[rate_hz]
+        first = round(self.start_s * rate_hz)
         n = max(2, int(self.span_s * rate_hz) + 1)
         lo_a = lo_e = np.full(3, np.inf)
         hi_a = hi_e = np.full(3, -np.inf)
         for start in range(0, n, 1_000_000):  # bounded memory on long recordings
-            t = np.arange(start, min(n, start + 1_000_000)) / rate_hz
+            t = (first + np.arange(start, min(n, start + 1_000_000))) / rate_hz
             a, e = self.scenario.acc(t), self.scenario.eps(t)
             lo_a, hi_a = np.minimum(lo_a, a.min(0)), np.maximum(hi_a, a.max(0))
             lo_e, hi_e = np.minimum(lo_e, e.min(0)), np.maximum(hi_e, e.max(0))
