@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import subprocess
 import sys
@@ -66,7 +67,7 @@ def read_back(exported: tuple[Path, Path, subprocess.CompletedProcess[str]]) -> 
 
 def test_every_channel_decodes_against_its_schema_and_holds_every_sample(
         exported: tuple[Path, Path, subprocess.CompletedProcess[str]], read_back: Read) -> None:
-    src, dst, proc = exported
+    src, _, proc = exported
     channels, msgs = read_back
     assert {"/decoded", "/forces", "/imu", "/tf", "/tf_static", "/status", "/reference",
             "/error"} <= set(channels)
@@ -87,7 +88,7 @@ def test_every_channel_decodes_against_its_schema_and_holds_every_sample(
     # log time = the sample time in the message, increasing
     times = [t for t, _ in got]
     assert times == [m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] for _, m in got]
-    assert all(b > a for a, b in zip(times, times[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(times))
     meta = channels["/decoded"]["metadata"]
     assert (meta["sample_rate_hz"], meta["rate_hz"], meta["decimation"]) == ("1000", "1000", "1")
     # the attitude as a FrameTransform per sample: the decoded quaternion, ground -> pedestal

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import foxglove
-from foxglove.websocket import ChannelView, Client
+from foxglove.websocket import ChannelView, Client, ServerListener
 
 from viz.channels import FoxgloveChannels, Reference
 from wire import bus
@@ -50,7 +50,7 @@ class BridgeSettings:
     queue_blocks: int = QUEUE_BLOCKS
 
 
-class _Listener:
+class _Listener(ServerListener):
     """Logs who subscribes to what (the server calls it from its own thread)."""
 
     def __init__(self) -> None:

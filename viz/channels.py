@@ -3,15 +3,15 @@
 Foxglove decodes json, protobuf, flatbuffer, ros1 and cdr, not the daemon's CBOR, so
 each block is split into one message per sample:
 
-| topic | encoding | what, per message |
-|---|---|---|
-| /decoded | JSON (schema sixaxis.DecodedSample) | one decoded sample: a, e (ground frame), specific force, e, rate (pedestal frame), attitude with its sigma, health flags |
-| /forces | JSON (sixaxis.ForcesSample) | the 12 branch forces of one sample (N) and their saturation |
-| /imu | JSON (sixaxis.ImuSample) | one reference-IMU sample |
-| /reference, /error | JSON (sixaxis.ReferenceSample, sixaxis.ErrorSample) | the simulated truth of a sim:// source and decoded - truth (eq. 39 per sample) |
-| /tf | protobuf foxglove.FrameTransform | the attitude: ground -> pedestal, per decoded sample |
-| /tf_static | protobuf foxglove.FrameTransform | world (z up) -> ground (from the gravity vector) |
-| /status | protobuf foxglove.Log | status messages and gap records |
+- /decoded (JSON, schema sixaxis.DecodedSample): one decoded sample: a, e (ground
+  frame), specific force, e and rate (pedestal frame), attitude and its sigma, health.
+- /forces (sixaxis.ForcesSample): the 12 branch forces of a sample (N), saturation.
+- /imu (sixaxis.ImuSample): one reference-IMU sample.
+- /reference, /error (sixaxis.ReferenceSample, ErrorSample): the simulated truth of a
+  sim:// source, and decoded - truth with eq. 39's per-axis % of the truth's range.
+- /tf (protobuf foxglove.FrameTransform): the attitude, ground -> pedestal, per sample.
+- /tf_static (foxglove.FrameTransform): world (z up) -> ground, from the gravity vector.
+- /status (protobuf foxglove.Log): status messages and gap records.
 
 Per-sample channels carry at most `max_rate_hz` messages per second: above it the
 samples whose index is a multiple of the decimation factor are kept, and the channel's
@@ -61,7 +61,7 @@ _TIMESTAMP: dict[str, Any] = {
 }
 
 
-def _vec(description: str, keys: str = "xyz") -> dict[str, Any]:
+def _vec(description: str, keys: str | tuple[str, ...] = "xyz") -> dict[str, Any]:
     return {"type": "object", "description": description,
             "properties": {k: _NUM for k in keys}, "required": list(keys)}
 
@@ -79,7 +79,7 @@ def _schema(title: str, description: str, properties: dict[str, Any]) -> dict[st
             "properties": props, "required": list(props)}
 
 
-DECODED_SCHEMA = _schema("sixaxis.DecodedSample", "one decoded sample of the six-axis accelerometer", {
+DECODED_SCHEMA = _schema("sixaxis.DecodedSample", "one decoded sample of the accelerometer", {
     "acc": _vec("linear acceleration a, ground frame, m/s^2"),
     "eps": _vec("angular acceleration e, ground frame, rad/s^2"),
     "specific_force": _vec("specific force R01^T (a - g), pedestal frame, m/s^2"),
@@ -326,7 +326,8 @@ class FoxgloveChannels:
               ) -> int:
         for t, m in zip(times, messages, strict=True):
             # allow_nan=False: a NaN that slipped through fails here, not in Foxglove
-            st.channel.log(json.dumps(m, allow_nan=False, separators=(",", ":")).encode(), log_time=t)
+            data = json.dumps(m, allow_nan=False, separators=(",", ":")).encode()
+            st.channel.log(data, log_time=t)
         self._count(topic, len(messages))
         return len(messages)
 
@@ -430,7 +431,7 @@ class FoxgloveChannels:
         if not pos.size or not self._wanted(st):
             return 0
         times = self._times(h.utc_ns, h.rate_hz, pos)
-        forces = _rows(((msg.volts[pos] - msg.offset_v) * msg.scale_n_per_v))
+        forces = _rows((msg.volts[pos] - msg.offset_v) * msg.scale_n_per_v)
         sat = msg.saturated[pos].astype(bool).tolist()
         return self._json(st, TOPIC_FORCES, times, [
             {"timestamp": _stamp(t), "sample": int(h.first_sample + p), "f_n": f,

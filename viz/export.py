@@ -88,7 +88,7 @@ def export_foxglove(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
     except Exception as exc:  # the SDK's own error types (an OSError underneath)
         raise ExportError(f"{dst_p}: cannot write: {exc}") from None
     try:
-        channels = FoxgloveChannels(context, max_rate_hz=max_rate_hz, gravity=run.gravity,
+        channels = FoxgloveChannels(context, max_rate_hz=max_rate_hz, gravity=run.gravity.tolist(),
                                     reference=reference)
         for name in (CONFIG_ATTACHMENT, CALIBRATION_ATTACHMENT):
             data = run.info.attachments.get(name)
