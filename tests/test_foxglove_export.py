@@ -170,3 +170,24 @@ def test_bad_input_is_one_line(daemon_recordings: RecordingFactory, tmp_path: Pa
     assert code == 2 and "--foxglove" in err
     code, err = export(str(src), "-o", str(tmp_path / "nodir" / "x.mcap"), "--foxglove")
     assert code == 2 and "no such folder" in err
+
+
+def test_the_docs_config_block_loads_and_their_commands_parse() -> None:
+    import re
+    import shlex
+    import tomllib
+
+    from config.daemon import from_dict
+    from sixaxis.cli import build_parser
+
+    text = (ROOT / "docs" / "foxglove.md").read_text()
+    blocks = re.findall(r"```(\w+)\n(.*?)```", text, re.S)
+    tomls = [body for lang, body in blocks if lang == "toml"]
+    assert len(tomls) == 1
+    cfg = from_dict(tomllib.loads(tomls[0]), "docs/foxglove.md")
+    assert cfg.foxglove.enabled and (cfg.foxglove.host, cfg.foxglove.port) == ("127.0.0.1", 8765)
+    commands = [line for lang, body in blocks if lang == "sh" for line in body.splitlines()
+                if line.startswith("sixaxis ")]
+    assert {c.split()[1] for c in commands} == {"foxglove", "export"}
+    for line in commands:
+        build_parser().parse_args(shlex.split(line)[1:])  # exits (fails) on a bad option
