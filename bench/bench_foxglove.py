@@ -40,8 +40,8 @@ def main() -> int:
     span_s = samples / rate
     size_mb = args.recording.stat().st_size / 1e6
     base = statistics.median(_read(args.recording) for _ in range(args.repeats))
-    print(f"recording {args.recording.name}: {size_mb:.2f} MB, {span_s:.1f} s of samples at {rate:g} Hz, messages "
-          f"{sum(info.message_counts.values())}")
+    print(f"recording {args.recording.name}: {size_mb:.2f} MB, {span_s:.1f} s of samples at "
+          f"{rate:g} Hz, messages {sum(info.message_counts.values())}")
     print("| variant | input MB/s | CPU s per recorded s | CPU / plain read | out MB | "
           "out / in | Foxglove messages |")
     print("|---|---:|---:|---:|---:|---:|---:|")

@@ -57,7 +57,7 @@ class FoxgloveClient:
         self.channels: dict[int, dict[str, Any]] = {}  # id -> advertised channel
         self.decoders: dict[int, SchemaDecoder] = {}
         self.subs: dict[int, int] = {}  # subscription id -> channel id
-        self.received: dict[str, list[tuple[int, dict[str, Any]]]] = {}
+        self.frames: dict[str, list[tuple[int, bytes]]] = {}  # topic -> (log time, payload)
         self.statuses: list[dict[str, Any]] = []
 
     def topic_ids(self) -> dict[str, int]:
@@ -97,11 +97,16 @@ class FoxgloveClient:
                 continue
             if frame[0] != OP_MESSAGE_DATA:
                 continue
+            # kept raw and decoded afterwards: a client this slow would lose messages
+            # (the server drops a slow client's oldest data)
             sid, log_time = struct.unpack_from("<IQ", frame, 1)
-            cid = self.subs[sid]
-            topic = self.channels[cid]["topic"]
-            self.received.setdefault(topic, []).append(
-                (log_time, self.decoders[cid].decode(bytes(frame[13:]))))
+            topic = self.channels[self.subs[sid]]["topic"]
+            self.frames.setdefault(topic, []).append((log_time, bytes(frame[13:])))
+
+    def received(self, topic: str) -> list[tuple[int, dict[str, Any]]]:
+        """The messages of `topic`, decoded and validated against the advertised schema."""
+        decoder = self.decoders[self.topic_ids()[topic]]
+        return [(t, decoder.decode(p)) for t, p in self.frames.get(topic, [])]
 
     def close(self) -> None:
         self.ws.close()
@@ -135,11 +140,11 @@ def test_live_daemon_serves_every_channel_per_sample(tmp_path: Path) -> None:
         assert client.server_info["name"] == "sixaxis"
         for topic in sorted(want):
             client.subscribe(topic)
-        client.pump(30, until=lambda: len(client.received.get("/decoded", [])) >= 1500
-                    and len(client.received.get("/status", [])) >= 1)
+        client.pump(30, until=lambda: len(client.frames.get("/decoded", [])) >= 1500
+                    and len(client.frames.get("/status", [])) >= 1)
     finally:
         proc.terminate()
-        out, _ = proc.communicate(timeout=60)
+        out, err = proc.communicate(timeout=60)
     client.close()
     assert not [s for s in client.statuses if s.get("level", 0) >= 2], client.statuses
     ids = client.topic_ids()
@@ -150,7 +155,9 @@ def test_live_daemon_serves_every_channel_per_sample(tmp_path: Path) -> None:
     meta = decoded_ch["metadata"]
     assert (meta["sample_rate_hz"], meta["rate_hz"], meta["decimation"]) == ("1000", "1000", "1")
     # per sample at 1 kHz: consecutive indices, sample times 1 ms apart
-    dec = client.received["/decoded"]
+    for topic in want:  # every message of every channel decodes against its schema
+        assert client.received(topic), topic
+    dec = client.received("/decoded")
     samples = np.array([m["sample"] for _, m in dec])
     assert len(dec) >= 1500 and np.all(np.diff(samples) == 1)
     times = np.array([t for t, _ in dec])
@@ -158,20 +165,21 @@ def test_live_daemon_serves_every_channel_per_sample(tmp_path: Path) -> None:
     quat = np.array([[m["quat"][k] for k in "xyzw"] for _, m in dec])
     assert np.allclose(np.linalg.norm(quat, axis=1), 1.0, atol=1e-9)
     # the decoded motion is the paper's (the live error against the simulated truth)
-    err_pct = np.array([[m["acc_pct"][a] for a in "xyz"] for _, m in client.received["/error"]])
+    err_pct = np.array([[m["acc_pct"][a] for a in "xyz"] for _, m in client.received("/error")])
     assert err_pct.size and float(np.median(err_pct)) < 5.0
     # the attitude as FrameTransforms: the same quaternion at the same sample time
     by_time = {t: m for t, m in dec}
-    tf = [(t, m) for t, m in client.received["/tf"] if t in by_time]
+    tf = [(t, m) for t, m in client.received("/tf") if t in by_time]
     assert len(tf) > 100
     for t, m in tf[:50]:
         assert (m["parent_frame_id"], m["child_frame_id"]) == ("ground", "pedestal")
         assert [m["rotation"][k] for k in "xyzw"] == pytest.approx(
             [by_time[t]["quat"][k] for k in "xyzw"], abs=1e-12)
-    imu = client.received["/imu"]
+    imu = client.received("/imu")
     assert imu and all(abs(m["acc"]["x"]) < 200 for _, m in imu)
-    assert {m["name"] for _, m in client.received["/status"]} & {"acquire", "decoder"}
+    assert {m["name"] for _, m in client.received("/status")} & {"acquire", "decoder"}
     assert "Foxglove on ws://127.0.0.1:" in out, out
+    assert proc.returncode == 0, err  # the bridge stopped cleanly with the others
 
 
 class _SlowChannels(FoxgloveChannels):

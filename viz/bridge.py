@@ -108,6 +108,7 @@ class Bridge:
         self._sub_ready = threading.Event()
         self._reader_error: BaseException | None = None
         self.server: Any = None
+        self.stopped_cleanly = True
         try:
             self.server = foxglove.start_server(
                 name="sixaxis", host=settings.host, port=settings.port,
@@ -186,7 +187,21 @@ class Bridge:
                 f"undecodable), {published} Foxglove messages, "
                 f"{self.queue.dropped} blocks dropped (converter behind)")
 
-    def close(self) -> None:
-        if self.server is not None:
-            self.server.stop()
-            self.server = None
+    def close(self, timeout_s: float = 3.0) -> bool:
+        """Stop serving; False when the server did not stop within `timeout_s`.
+
+        The SDK's stop waits for every client's connection to close, which a client that
+        stopped reading (a frozen app at the end of a tunnel) never lets happen: the stop
+        runs in a daemon thread, and the caller exits without it (`sixaxis foxglove` then
+        leaves with os._exit, so the SDK's exit hook does not wait either)."""
+        if self.server is None:
+            return self.stopped_cleanly
+        server, self.server = self.server, None
+        done = threading.Thread(target=server.stop, name="foxglove-stop", daemon=True)
+        done.start()
+        done.join(timeout_s)
+        self.stopped_cleanly = not done.is_alive()
+        if not self.stopped_cleanly:
+            log.warning("a Foxglove client did not let go of its connection within %.0f s: "
+                        "stopping without it", timeout_s)
+        return self.stopped_cleanly

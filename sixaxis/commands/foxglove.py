@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import threading
 
@@ -91,4 +92,9 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
     sdnotify.notify("STOPPING=1")
     log.info("stopped: %s", bridge.status_line())
+    if not bridge.stopped_cleanly:  # the SDK's exit hook would wait for that client too
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(0)
     return 0
