@@ -273,3 +273,34 @@ def test_a_remote_address_must_be_asked_for(tmp_path: Path,
     err = capsys.readouterr().err
     assert code == 2 and "foxglove.host: expected a loopback address" in err
     assert "Traceback" not in err
+
+
+def test_a_client_that_stopped_reading_cannot_keep_the_bridge_from_stopping() -> None:
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    bridge = Bridge(BridgeSettings(endpoints=[endpoint], port=0))
+    stop = threading.Event()
+    runner = threading.Thread(target=bridge.run, args=(stop,))
+    runner.start()
+    # max_queue=1: the client reads one frame ahead, then TCP pushes back on the server
+    ws = connect(f"ws://127.0.0.1:{bridge.port}", subprotocols=[SUBPROTOCOL],
+                 max_queue=1).__enter__()
+    try:
+        json.loads(ws.recv(timeout=5))  # serverInfo
+        channel = foxglove.Channel("/bulk", schema={"type": "object"}, context=bridge.context)
+        advertised: list[dict[str, Any]] = []
+        while not any(c["topic"] == "/bulk" for c in advertised):
+            msg = json.loads(ws.recv(timeout=5))
+            advertised += msg.get("channels", [])
+        cid = next(c["id"] for c in advertised if c["topic"] == "/bulk")
+        ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": 1, "channelId": cid}]}))
+        time.sleep(0.5)
+        payload = json.dumps({"x": "a" * 4000}).encode()
+        for _ in range(20_000):  # 80 MB the client never reads
+            channel.log(payload)
+        t0 = time.monotonic()
+        stop.set()
+        runner.join(15)
+        assert not runner.is_alive() and time.monotonic() - t0 < 10
+    finally:
+        stop.set()
+        ws.close_socket()
