@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import base64
 import json
+import socket
 import struct
 import subprocess
 import sys
@@ -273,6 +274,17 @@ def test_a_remote_address_must_be_asked_for(tmp_path: Path,
     err = capsys.readouterr().err
     assert code == 2 and "foxglove.host: expected a loopback address" in err
     assert "Traceback" not in err
+
+
+def test_a_port_in_use_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        code = main(["foxglove", "--port", str(port), "--duration", "1"])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and f"cannot serve Foxglove on 127.0.0.1:{port}:" in err
+    assert "in use" in err and len(err.splitlines()) == 1
 
 
 def test_a_client_that_stopped_reading_cannot_keep_the_bridge_from_stopping() -> None:

@@ -113,9 +113,10 @@ class Bridge:
             self.server = foxglove.start_server(
                 name="sixaxis", host=settings.host, port=settings.port,
                 context=self.context, server_listener=self.listener)
-        except Exception as exc:  # the SDK raises its own error types (RuntimeError...)
+        except Exception as exc:  # the SDK raises its own error types (FoxgloveError)
+            text = str(exc).splitlines()[0] if str(exc) else repr(exc)
             raise BridgeError(f"cannot serve Foxglove on {settings.host}:{settings.port}: "
-                              f"{str(exc).splitlines()[0] if str(exc) else exc!r}") from exc
+                              f"{text}") from exc
         self.port = int(self.server.port)  # the bound one (port 0: any free port)
 
     @property
