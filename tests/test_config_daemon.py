@@ -23,7 +23,7 @@ def test_defaults_run_on_the_simulator() -> None:
 def test_example_file_is_valid_and_matches_defaults() -> None:
     cfg = daemon.load(EXAMPLE)
     defaults = daemon.load(None)
-    for section in ("sensor", "acquire", "decoder", "recorder", "bus", "service"):
+    for section in ("sensor", "acquire", "decoder", "recorder", "bus", "service", "foxglove"):
         assert getattr(cfg, section) == getattr(defaults, section), section
 
 
