@@ -404,15 +404,18 @@ class FoxgloveChannels:
         h = msg.header
         sr = self._stream(TOPIC_REFERENCE, h.rate_hz, "simulated truth of " + h.source)
         se = self._stream(TOPIC_ERROR, h.rate_hz, h.source)
+        want_r, want_e = self._wanted(sr), self._wanted(se)
+        if not (want_r or want_e):
+            return 0
         ref_a, ref_e = self.reference.at(index, h.rate_hz)
         acc_range, eps_range = self.reference.ranges(h.rate_hz)
         done = 0
-        if self._wanted(sr):
+        if want_r:
             ra, re_ = _rows(ref_a), _rows(ref_e)
             done += self._json(sr, TOPIC_REFERENCE, times, [
                 {"timestamp": _stamp(t), "sample": int(i), "acc": _xyz(a), "eps": _xyz(e)}
                 for t, i, a, e in zip(times, index, ra, re_, strict=True)])
-        if self._wanted(se):
+        if want_e:
             da, de = msg.acc[pos] - ref_a, msg.eps[pos] - ref_e
             pa = _rows(100.0 * np.abs(da) / acc_range)
             pe = _rows(100.0 * np.abs(de) / eps_range)
