@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import base64
 import json
+import signal
 import socket
 import struct
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -257,6 +259,17 @@ def test_decimation_above_max_rate_keeps_every_kth_sample_across_blocks(tmp_path
     assert (meta["sample_rate_hz"], meta["rate_hz"], meta["decimation"]) == ("5000", "1000", "5")
 
 
+@pytest.fixture
+def own_signals() -> Iterator[None]:
+    """`sixaxis foxglove` run in-process sets SIGTERM/SIGINT handlers: give pytest its own
+    back afterwards."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, handler in saved.items():
+        signal.signal(s, handler)
+
+
+@pytest.mark.usefixtures("own_signals")
 def test_a_remote_address_must_be_asked_for(tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     p = tmp_path / "remote.toml"
@@ -276,6 +289,7 @@ def test_a_remote_address_must_be_asked_for(tmp_path: Path,
     assert "Traceback" not in err
 
 
+@pytest.mark.usefixtures("own_signals")
 def test_a_port_in_use_is_one_line(capsys: pytest.CaptureFixture[str]) -> None:
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
