@@ -29,9 +29,11 @@ def _settings(path: Path) -> dict[str, list[str]]:
 
 def test_there_is_one_unit_per_service() -> None:
     assert [p.name for p in SERVICES] == [
-        "sixaxis-acquire.service", "sixaxis-decode.service", "sixaxis-record.service"]
+        "sixaxis-acquire.service", "sixaxis-decode.service", "sixaxis-foxglove.service",
+        "sixaxis-record.service"]
     wants = _settings(UNITS / "sixaxis.target")["Wants"][0].split()
-    assert wants == [p.name for p in SERVICES]
+    # the Foxglove bridge is opt-in (no authentication in its protocol): not in the target
+    assert wants == [p.name for p in SERVICES if p.name != "sixaxis-foxglove.service"]
 
 
 @pytest.mark.parametrize("unit", SERVICES, ids=lambda p: p.name)
@@ -76,3 +78,5 @@ def test_subscribers_start_before_acquisition_and_stop_after_it() -> None:
     assert set(after["sixaxis-acquire"]) == {"sixaxis-decode.service", "sixaxis-record.service"}
     assert after["sixaxis-decode"] == ["sixaxis-record.service"]
     assert after["sixaxis-record"] == []
+    assert set(after["sixaxis-foxglove"]) == {
+        "sixaxis-acquire.service", "sixaxis-decode.service", "sixaxis-record.service"}
