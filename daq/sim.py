@@ -37,7 +37,7 @@ SCHEME = "sim"
 # ~10 us/sample) it jumps instead, keeping the orientation of the last sample read.
 FAST_FORWARD_MAX_S = 600.0
 USAGE = ("sim://SCENARIO?rate=HZ&realtime=true|false&seed=N&noise=V_RMS&ac=true|false"
-         "&tau=S&block_ms=MS&dead=CH[,CH...]&model=PRESET&duration=S&rest_s=S")
+         "&tau=S&block_ms=MS&dead=CH[,CH...]&model=PRESET&duration=S&rest_s=S&speed=X")
 OPTIONS: dict[str, Option] = {
     "rate": Option(float, 1000.0, "sample rate, Hz"),
     "realtime": Option(bool, True, "pace blocks to the wall clock; false = as fast as read()"),
@@ -50,6 +50,9 @@ OPTIONS: dict[str, Option] = {
     "model": Option(str, "", "sensor model preset; empty = the daemon's preset or paper-sim"),
     "duration": Option(float, 0.0, "stop (EOFError) after this many seconds; 0 = endless"),
     "rest_s": Option(float, 0.0, "seconds at rest before the scenario starts (for a tare)"),
+    # Minutes of slow motion (a wave buoy) in seconds of a test. Sample times stay on the
+    # stream's own axis (index / rate), as a replay at --speed X stamps them.
+    "speed": Option(float, 1.0, "with realtime: stream seconds per wall-clock second"),
 }
 
 
@@ -88,6 +91,8 @@ class SimForceSource(ForceSource):
             errors.append(f"rest_s={o['rest_s']}: expected >= 0")
         if not (o["noise"] >= 0 and math.isfinite(o["noise"])):
             errors.append(f"noise={o['noise']}: expected >= 0")
+        if not (o["speed"] > 0 and math.isfinite(o["speed"])):
+            errors.append(f"speed={o['speed']}: expected a number > 0")
         dead: list[int] = []
         for part in filter(None, (p.strip() for p in o["dead"].split(","))):
             if not part.isdigit() or not 0 <= int(part) < 12:
@@ -106,6 +111,7 @@ class SimForceSource(ForceSource):
         self.scenario = SCENARIOS[su.target].delayed(o["rest_s"])
         self.rate_hz = float(o["rate"])
         self.realtime = bool(o["realtime"])
+        self.speed = float(o["speed"])
         self.block = max(1, round(o["block_ms"] * 1e-3 * self.rate_hz))
         self.tau_s = float(o["tau"]) if o["ac"] else math.inf
         self.noise_v = float(o["noise"])
@@ -143,6 +149,12 @@ class SimForceSource(ForceSource):
             raise RuntimeError(f"{self.url}: epoch before start()")
         return self._t0[1], self._t0[0]
 
+    def produced_mono_ns(self) -> int:
+        """CLOCK_MONOTONIC ns (the stream's time axis) of the next sample not yet read: a
+        simulated IMU follows it (imu.sim.SimImuSource.follow), so that it cannot run
+        ahead when this simulator falls behind its schedule (a loaded machine, speed > 1)."""
+        return self._t0[1] + round(self._next * 1e9 / self.rate_hz)
+
     def read(self, timeout: float) -> ForceEvent | None:
         from decoder import forward_forces
 
@@ -158,7 +170,7 @@ class SimForceSource(ForceSource):
         first = self._next
         if self.realtime:
             # the block exists once its last sample has been "converted"
-            due = self._t0[1] + round((first + n) * 1e9 / self.rate_hz)
+            due = self._t0[1] + round((first + n) * 1e9 / (self.rate_hz * self.speed))
             wait = (due - time.monotonic_ns()) / 1e9
             if wait > timeout:
                 self._closed.wait(max(timeout, 0.0))
@@ -187,7 +199,7 @@ class SimForceSource(ForceSource):
         """Continue the scenario where the wall clock says it is (see ForceSource.resume)."""
         if self._stream is None or self._chain is None:
             raise RuntimeError(f"{self.url}: resume() before start()")
-        wall = math.ceil((time.monotonic_ns() - t0_mono_ns) * self.rate_hz / 1e9)
+        wall = math.ceil((time.monotonic_ns() - t0_mono_ns) * self.rate_hz * self.speed / 1e9)
         first = max(int(next_index), wall)
         stream = self._stream
         base = int(checkpoint.get("index", 0))

@@ -34,6 +34,10 @@ Built-in scenarios (`SCENARIOS`):
   sum within +-15 deg), a slow yaw oscillation about x0 (+-30 deg range).
 - "vehicle": 0.7-3 Hz, 1-3 m/s^2 per term, roll/pitch within +-15 deg, yaw range 20
   deg at 0.7 Hz, rates under 200 deg/s.
+- "jonswap": a random sea: heave (along -g, i.e. -x0) of a JONSWAP spectrum with
+  Hs = 2 m, Tp = 8 s (gamma 3.3) as 64 random-phase components over 0.05-0.5 Hz, the
+  orbital surge/sway that goes with it, and roll/pitch swinging a few degrees
+  (`jonswap()` makes other seas; its `Scenario.description` states the true Hs).
 - "rest": no motion (gravity only).
 
 The last two are multi-frequency (`Scenario.components`), within the ranges of a
@@ -144,6 +148,8 @@ class Scenario:
         amp, ph = np.array(self.eps_amplitude), np.array(self.eps_phase)
         out: F64 = env * amp * np.cos(self._omega() * tt + ph)
         for c in self.components:
+            if not any(c.eps_amplitude):  # adds exact zeros: skipped (a random sea's terms)
+                continue
             w = 2.0 * math.pi * c.frequency_hz
             out = out + env * np.array(c.eps_amplitude) * np.cos(w * tt + np.array(c.eps_phase))
         return out
@@ -153,6 +159,8 @@ class Scenario:
         out = self._rate_term(t, self._omega(), np.array(self.eps_amplitude),
                               np.array(self.eps_phase))
         for c in self.components:
+            if not any(c.eps_amplitude):  # a purely linear term (most of a random sea)
+                continue
             out = out + self._rate_term(t, 2.0 * math.pi * c.frequency_hz,
                                         np.array(c.eps_amplitude), np.array(c.eps_phase))
         return out
@@ -207,6 +215,89 @@ def _swing(f_hz: float, deg1: float, deg2: float) -> tuple[float, float]:
     degrees peak to peak: 2 E / w^2 = angle range."""
     w = 2.0 * math.pi * f_hz
     return (0.5 * math.radians(deg1) * w * w, 0.5 * math.radians(deg2) * w * w)
+
+
+def jonswap_spectrum(f: F64, hs_m: float, tp_s: float, gamma: float = 3.3) -> F64:
+    """The JONSWAP heave spectrum S(f) in m^2/Hz, scaled so that 4 sqrt(m0) = hs_m over
+    f > 0 (numerically, on a fine grid to 10 / tp_s)."""
+    def shape(x: F64) -> F64:
+        x = np.asarray(x, float)
+        fp = 1.0 / tp_s
+        sigma = np.where(x <= fp, 0.07, 0.09)
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            r = np.exp(-((x - fp) ** 2) / (2.0 * sigma**2 * fp**2))
+            out = x**-5.0 * np.exp(-1.25 * (fp / x) ** 4) * gamma**r
+        return np.asarray(np.where(x > 0, out, 0.0))
+
+    grid = np.linspace(1e-4, 10.0 / tp_s, 200_001)
+    m0 = float(np.sum(shape(grid)) * (grid[1] - grid[0]))
+    return np.asarray(shape(f) * (hs_m / 4.0) ** 2 / m0)
+
+
+def jonswap(hs_m: float = 2.0, tp_s: float = 8.0, seed: int = 1, n: int = 64,
+            band_hz: tuple[float, float] = (0.05, 0.5), gamma: float = 3.3,
+            tilt_deg: float = 10.0) -> Scenario:
+    """A random sea of significant wave height `hs_m` (4 sqrt(m0) of the heave).
+
+    Heave: `n` components over `band_hz`, one per equal bin at a random frequency within
+    it, amplitude sqrt(2 S(f) df) of `jonswap_spectrum`, random phase; the amplitudes are
+    then scaled so that 4 sqrt(sum a^2 / 2) is exactly `hs_m` (the truth of the discrete
+    sea; a long record's 4 std(heave) converges to it). Heave is up, along -g (g is
+    (9.80665, 0, 0): x0 points down). A floating buoy also moves on the wave orbit:
+    surge along y0 (the same amplitude, in quadrature: deep water) and a third of it as
+    sway along z0. Roll and pitch (ground rates about y0, z0) swing over `tilt_deg`
+    peak to peak in 4 terms near the peak; their phases are 0 or pi, so the rate has
+    no mean (not phase-locked to the wave slope: the buoy's tilt is what the attitude
+    filter has to take out, not a signal here).
+    """
+    if not (hs_m > 0 and tp_s > 0 and n >= 1 and 0 < band_hz[0] < band_hz[1]):
+        raise ValueError(f"jonswap: expected hs_m > 0, tp_s > 0, n >= 1 and a band "
+                         f"0 < f1 < f2, got {hs_m}, {tp_s}, {n}, {band_hz}")
+    rng = np.random.default_rng(seed)
+    edges = np.linspace(band_hz[0], band_hz[1], n + 1)
+    freqs = edges[:-1] + rng.uniform(0.0, 1.0, n) * np.diff(edges)
+    amp = np.sqrt(2.0 * jonswap_spectrum(freqs, hs_m, tp_s, gamma) * np.diff(edges))
+    amp *= (hs_m / 4.0) / math.sqrt(float(np.sum(amp**2)) / 2.0)
+    phase = rng.uniform(0.0, 2.0 * math.pi, n)
+    comps: list[Component] = []
+    for f, a, ph in zip(freqs.tolist(), amp.tolist(), phase.tolist(), strict=True):
+        acc = a * (2.0 * math.pi * f) ** 2
+        # heave z = a sin(w t + ph) up = -x0, so a_x0 = +a w^2 sin(w t + ph)
+        comps.append(Component(f, (acc, acc, acc / 3.0),
+                               (ph, ph + 0.5 * math.pi, ph + 0.5 * math.pi)))
+    fp = 1.0 / tp_s
+    for i, f in enumerate((fp * np.array([0.8, 1.0, 1.2, 1.5])).tolist()):
+        swing = _swing(f, tilt_deg / 3.0 * rng.uniform(0.5, 1.0),
+                       tilt_deg / 3.0 * rng.uniform(0.5, 1.0))
+        signs = rng.choice([0.0, math.pi], 2)
+        comps.append(Component(f * (1.0 + 0.01 * i), eps_amplitude=(0.0, *swing),
+                               eps_phase=(0.0, float(signs[0]), float(signs[1]))))
+    first, rest = comps[0], tuple(comps[1:])
+    return Scenario(
+        name="jonswap",
+        description=f"Random sea: JONSWAP heave Hs = {hs_m:g} m, Tp = {tp_s:g} s "
+        f"(gamma {gamma:g}), {n} components {band_hz[0]:g}-{band_hz[1]:g} Hz, seed {seed}; "
+        f"orbital surge/sway; roll/pitch within {tilt_deg:g} deg",
+        frequency_hz=first.frequency_hz, acc_amplitude=first.acc_amplitude,
+        acc_phase=first.acc_phase, eps_amplitude=first.eps_amplitude,
+        eps_phase=first.eps_phase, components=rest)
+
+
+def heave_amplitudes(sc: Scenario, up: F64) -> tuple[F64, F64]:
+    """(frequencies Hz, displacement amplitudes m) of the heave along the unit vector
+    `up` of a multi-frequency scenario's linear terms: a = A sin(w t + psi) displaces
+    by -A / w^2 sin(w t + psi) (the oscillating part; from rest a motion also drifts
+    at the constant velocity of its start, which no wave sensor keeps)."""
+    terms = [(sc.frequency_hz, sc.acc_amplitude, sc.acc_phase)] + [
+        (c.frequency_hz, c.acc_amplitude, c.acc_phase) for c in sc.components]
+    phasors: dict[float, complex] = {}
+    for f, amp, ph in terms:
+        if f > 0:  # sinusoids of one frequency (axes, terms) add up to one sinusoid
+            z = complex(np.sum(np.asarray(up) * np.array(amp) * np.exp(1j * np.array(ph))))
+            phasors[f] = phasors.get(f, 0j) + z
+    f_out = np.array(sorted(phasors))
+    a_out = np.array([abs(phasors[f]) / (2.0 * math.pi * f) ** 2 for f in f_out])
+    return f_out, a_out
 
 
 SCENARIOS: dict[str, Scenario] = {
@@ -272,6 +363,7 @@ SCENARIOS: dict[str, Scenario] = {
                       (0.0, *_swing(3.0, 1.5, 1.5)), (0.0, 0.0, math.pi)),
         ),
     ),
+    "jonswap": jonswap(),
     "rest": Scenario(
         name="rest",
         description="Pedestal at rest (gravity only)",

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
@@ -321,10 +322,12 @@ SIM_OPTIONS: dict[str, Option] = {
     "block": Option(int, 0, "samples per block; 0 = rate/50"),
     "gravity": Option(str, "", "gravity vector GX,GY,GZ in m/s^2, ground frame; "
                       "default 9.80665,0,0"),
+    # As the sim DAQ's speed: sample times stay on the stream's own axis (index / rate).
+    "speed": Option(float, 1.0, "with realtime: stream seconds per wall-clock second"),
 }
 SIM_USAGE = ("sim://SCENARIO?rate=200&seed=0&realtime=true&duration=0&ideal=false&block=0"
              "&rest_s=0&model=table3"
-             "&gravity=9.80665,0,0")
+             "&gravity=9.80665,0,0&speed=1")
 
 
 class SimImuSource(ImuSource):
@@ -357,6 +360,9 @@ class SimImuSource(ImuSource):
         if not (math.isfinite(self.rest_s) and self.rest_s >= 0):
             raise SourceURLError(f"{url!r}: rest_s must be >= 0 (form: {SIM_USAGE})")
         self.block = int(u.options["block"]) or max(1, round(self.rate_hz / 50.0))
+        self.speed = float(u.options["speed"])
+        if not (math.isfinite(self.speed) and self.speed > 0):
+            raise SourceURLError(f"{url!r}: speed must be a number > 0 (form: {SIM_USAGE})")
         if self.scenario not in scenario_names():
             raise SourceURLError(f"{url!r}: unknown scenario {self.scenario!r} "
                                  f"(known: {', '.join(scenario_names())}; form: {SIM_USAGE})")
@@ -384,8 +390,27 @@ class SimImuSource(ImuSource):
         self._t0_utc = 0
         self._t0_mono = 0
         self._epoch: tuple[int, int] | None = None
+        self._follow: Callable[[], int] | None = None
+        self._follow_slack_ns = 0
         if epoch is not None:
             self.set_epoch(*epoch)
+
+    def follow(self, produced_mono_ns: Callable[[], int], slack_s: float = 1.0) -> None:
+        """Hand out no sample later than `produced_mono_ns() + slack_s` (the simulated
+        DAQ's progress, daq.sim.SimForceSource.produced_mono_ns). Real devices share
+        time; two simulators share only the wall clock, and a DAQ simulator that falls
+        behind it would leave the IMU further ahead than the decoder buffers. Within the
+        slack (a DAQ that keeps up) pacing is by the wall clock alone, as without it."""
+        self._follow = produced_mono_ns
+        self._follow_slack_ns = round(slack_s * 1e9)
+
+    def _followed(self, n: int) -> int:
+        """n, reduced so that the block ends within the followed source's progress."""
+        if self._follow is None:
+            return n
+        limit_ns = self._follow() + self._follow_slack_ns
+        allowed = math.floor((limit_ns - self._t0_mono) * self.rate_hz / 1e9) + 1 - self._index
+        return max(0, min(n, allowed))
 
     def set_epoch(self, mono_ns: int, utc_ns: int) -> None:
         """Scenario time zero on CLOCK_MONOTONIC and in UTC (ns); call before `start()`."""
@@ -421,7 +446,7 @@ class SimImuSource(ImuSource):
             n = min(n, limit - self._index)
         if self.realtime:
             # The block is due when its last sample's time has passed.
-            due_ns = self._t0_mono + int((self._index + n) * 1e9 / self.rate_hz)
+            due_ns = self._t0_mono + int((self._index + n) * 1e9 / (self.rate_hz * self.speed))
             wait = (due_ns - time.monotonic_ns()) / 1e9
             if wait > timeout:
                 time.sleep(max(timeout, 0.0))
@@ -429,10 +454,14 @@ class SimImuSource(ImuSource):
             if wait > 0:
                 time.sleep(wait)
             # Catch up with everything due (bounded) after a slow consumer.
-            behind = int((time.monotonic_ns() - self._t0_mono) * self.rate_hz / 1e9) - self._index
+            behind = (int((time.monotonic_ns() - self._t0_mono) * self.rate_hz * self.speed / 1e9)
+                      - self._index)
             n = max(n, min(behind, 50 * self.block))
             if limit is not None:
                 n = min(n, limit - self._index)
+            n = self._followed(n)
+            if n == 0:
+                return None
         motion = self._stream.next(n)
         out = imu_samples(motion, self._sim)
         first = self._index
@@ -441,7 +470,9 @@ class SimImuSource(ImuSource):
         rel_ns = np.round(np.arange(first, first + n) * (1e9 / self.rate_hz)).astype(np.int64)
         host_ns = self._t0_utc + rel_ns
         mono_ns = self._t0_mono + rel_ns
-        read_ns = time.monotonic_ns() if self.realtime else -1
+        read_ns = -1
+        if self.realtime:  # on the stream's time axis, like the sample times (speed != 1)
+            read_ns = self._t0_mono + round((time.monotonic_ns() - self._t0_mono) * self.speed)
         header = Header(seq=self._seq, first_sample=first, rate_hz=self.rate_hz,
                         utc_ns=int(host_ns[0]), mono_ns=int(mono_ns[0]), source=self.url)
         self._seq += 1
@@ -466,7 +497,8 @@ class SimImuSource(ImuSource):
         index the wall clock says, never below `next_index`, on the stream's clocks."""
         self.start()
         assert self._stream is not None
-        first = max(next_index, math.ceil((time.monotonic_ns() - t0_mono_ns) * self.rate_hz / 1e9))
+        first = max(next_index, math.ceil((time.monotonic_ns() - t0_mono_ns) * self.rate_hz
+                                          * self.speed / 1e9))
         for done in range(self._index, first, 100_000):  # the motion up to there, in steps
             self._stream.next(min(100_000, first - done))
         self._index, self._t0_utc, self._t0_mono = first, t0_utc_ns, t0_mono_ns

@@ -19,7 +19,7 @@ import numpy.typing as npt
 
 from config.daemon import ConfigError, DaemonConfig, from_dict
 from decoder.model import SensorModel
-from decoder.simulate import Motion
+from decoder.simulate import Motion, Scenario
 from recording import reader
 from wire.messages import TOPIC_DECODED, TOPIC_FORCES, TOPIC_IMU
 
@@ -71,17 +71,27 @@ class Run:
         """Force sample times in s on the force sample clock (index / rate)."""
         return np.asarray(self[TOPIC_FORCES].sample_index / self.rate_hz, dtype=float)
 
-    def sim_truth(self, sample_index: npt.NDArray[np.int64] | None = None) -> Motion | None:
-        """The simulated motion at the force sample indices (or at `sample_index`), or
-        None when the recording is not of the sim:// source."""
+    def sim_scenario(self) -> Scenario | None:
+        """The simulated scenario (with its rest period) of a recording of the sim://
+        source, or None. Its `acc(t)` is the true ground-frame acceleration, analytic and
+        cheap; `sim_truth` also integrates the orientation."""
         if not self.is_sim:
             return None
         from config.urls import parse
         from daq.sim import OPTIONS, SCHEME, USAGE
-        from decoder.simulate import SCENARIOS, simulate
+        from decoder.simulate import SCENARIOS
 
         url = parse(self.config.acquire.daq, SCHEME, OPTIONS, USAGE)
-        scenario = SCENARIOS[url.target].delayed(url.options["rest_s"])
+        return SCENARIOS[url.target].delayed(url.options["rest_s"])
+
+    def sim_truth(self, sample_index: npt.NDArray[np.int64] | None = None) -> Motion | None:
+        """The simulated motion at the force sample indices (or at `sample_index`), or
+        None when the recording is not of the sim:// source."""
+        from decoder.simulate import simulate
+
+        scenario = self.sim_scenario()
+        if scenario is None:
+            return None
         idx = self[TOPIC_FORCES].sample_index if sample_index is None else sample_index
         n = int(idx.max()) + 1 if idx.size else 0
         m = simulate(scenario, self.rate_hz, n / self.rate_hz)

@@ -298,6 +298,11 @@ class AcquireService:
             epoch, set_epoch = getattr(force, "epoch", None), getattr(reference, "set_epoch", None)
             if epoch is not None and set_epoch is not None:
                 set_epoch(*epoch)
+            # ... and the IMU simulator keeps within a second of the DAQ simulator's progress
+            follow = getattr(reference, "follow", None)
+            produced = getattr(force, "produced_mono_ns", None)
+            if follow is not None and produced is not None:
+                follow(produced)
             reference.start()
         self._continuity(force, reference)
         period = self.cfg.service.status_period_s
