@@ -15,7 +15,9 @@ From the decoded ground-frame acceleration `acc` of a recording:
    double integral accumulates from any offset or low-frequency error (it grows as t^2) is
    never formed, because nothing below the band is integrated;
 4. zero up-crossing waves of that heave: `H1/3`, the mean of the highest third of the
-   wave heights, with `Hmax`, the number of waves and their mean period Tz.
+   wave heights, with `Hmax`, the number of waves and their mean period Tz (leaving out
+   the first and last SETTLE_PERIODS / f1 seconds of the recording, where the
+   integration has data on one side only).
 
 Windows are consecutive and whole (`window_s`, 20 minutes by default, as a wave buoy's
 burst); a recording shorter than one window is an error that says how long it needs.
@@ -43,8 +45,13 @@ SCHEMA = "sixaxis.waves/1"
 # A window with more of its samples missing (filled by interpolation) than this is
 # reported but marked invalid: the filled stretch carries no waves.
 MAX_MISSING_FRACTION = 0.01
-LOW_ROLLOFF = 0.8  # the integration's high-pass rises from LOW_ROLLOFF * f1 to f1
+LOW_ROLLOFF = 0.5  # the integration's high-pass rises from LOW_ROLLOFF * f1 to f1
 HIGH_ROLLOFF = 1.25  # and its low-pass falls from f2 to HIGH_ROLLOFF * f2
+# The heave within this many periods of the band's lower edge of either end of the
+# recording is left out of the zero-crossing analysis: there the integration has data on
+# one side only (with the mirrored end its error is up to 2-6 % of the heave 2 periods
+# from the end, under 1 % after 4; tests/test_lab_waves.py).
+SETTLE_PERIODS = 2.0
 
 
 @dataclass(frozen=True)
@@ -278,7 +285,9 @@ def zero_upcrossing(heave: F64, rate_hz: float) -> ZeroCrossing:
     return ZeroCrossing(heights, np.diff(t_cross))
 
 
-def wave_stats(acc_up: F64, heave: F64, rate_hz: float, settings: WaveSettings) -> WaveStats:
+def wave_stats(acc_up: F64, heave: F64, rate_hz: float, settings: WaveSettings,
+               crossing: slice = slice(None)) -> WaveStats:
+    """Spectrum and moments of `acc_up`, zero up-crossing waves of `heave[crossing]`."""
     spec = heave_spectrum(acc_up, rate_hz, settings)
     f, s = spec.f_hz, spec.heave_m2_per_hz
     df = float(f[1] - f[0]) if f.size > 1 else 0.0
@@ -286,7 +295,8 @@ def wave_stats(acc_up: F64, heave: F64, rate_hz: float, settings: WaveSettings) 
     # Var(m0 estimate) of a Gaussian sea over T seconds ~ (1/T) integral S^2 df
     duration = acc_up.size / rate_hz
     rel_m0 = math.sqrt(float(np.sum(s**2) * df) / duration) / m0 if m0 > 0 else math.nan
-    return WaveStats(spec, zero_upcrossing(heave, rate_hz), heave, m0, m1, m2, 0.5 * rel_m0)
+    return WaveStats(spec, zero_upcrossing(heave[crossing], rate_hz), heave, m0, m1, m2,
+                     0.5 * rel_m0)
 
 
 def _decoded_span(run: Run) -> tuple[float, int]:
@@ -322,27 +332,24 @@ def analyse(path: str | Path, settings: WaveSettings | None = None,
                          record_s=acc_up.size / rate, samples=count, missing=missing,
                          holes=holes)
     truth_up = _truth_acc_up(run, result, first, acc_up.size, up)
-    total = float(n_win * (2 if truth_up is not None else 1))
-    done = 0.0
     heave = integrate_heave(acc_up, rate, settings.band_hz)
     heave_true = (integrate_heave(truth_up, rate, settings.band_hz)
                   if truth_up is not None else None)
+    settle = round(SETTLE_PERIODS / settings.band_hz[0] * rate)
     for k in range(n_win):
         sl = slice(k * per_window, (k + 1) * per_window)
+        cross = slice(max(settle - sl.start, 0),
+                      per_window - max(sl.stop - (acc_up.size - settle), 0))
         a = acc_up[sl]
         w = Window(start_s=(first + sl.start) / rate, end_s=(first + sl.stop) / rate,
                    samples=per_window, missing=int((~have[sl]).sum()),
                    mean_acc_up=float(np.mean(a)),
-                   measured=wave_stats(a, heave[sl], rate, settings))
-        done += 1
-        if progress is not None:
-            progress(done, total)
+                   measured=wave_stats(a, heave[sl], rate, settings, cross))
         if truth_up is not None and heave_true is not None:
-            w.truth = wave_stats(truth_up[sl], heave_true[sl], rate, settings)
-            done += 1
-            if progress is not None:
-                progress(done, total)
+            w.truth = wave_stats(truth_up[sl], heave_true[sl], rate, settings, cross)
         result.windows.append(w)
+        if progress is not None:
+            progress(k + 1, n_win)
     _notes(result)
     return result
 

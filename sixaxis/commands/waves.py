@@ -47,7 +47,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = analyse(args.file, settings, progress=progress)
     except LabInputError as exc:
-        progress.close()
+        if progress.done:  # end a bar already drawn; nothing to report otherwise
+            progress.close()
         print(f"sixaxis waves: {exc}", file=sys.stderr)
         return 1
     progress.close()
