@@ -199,22 +199,23 @@ def vertical_up(gravity: F64) -> F64:
 
 
 def fill_holes(sample_index: npt.NDArray[np.int64], values: F64
-               ) -> tuple[F64, npt.NDArray[np.bool_], int]:
-    """Values on the contiguous index grid first..last, holes (and non-finite values)
-    linearly interpolated: (values, which samples were there, holes)."""
+               ) -> tuple[F64, npt.NDArray[np.bool_], int, int]:
+    """Values on the contiguous index grid first..last (of the finite values), holes (and
+    non-finite values) linearly interpolated: (values, which samples were there, holes,
+    first index)."""
     idx = np.asarray(sample_index, dtype=np.int64)
     order = np.argsort(idx, kind="stable")
     idx, vals = idx[order], np.asarray(values, dtype=float)[order]
     keep = np.concatenate([[True], np.diff(idx) > 0]) & np.isfinite(vals)
     idx, vals = idx[keep], vals[keep]
     if idx.size < 2:
-        return vals, np.ones(vals.size, dtype=bool), 0
+        return vals, np.ones(vals.size, dtype=bool), 0, int(idx[0]) if idx.size else 0
     grid = np.arange(idx[0], idx[-1] + 1)
     have = np.zeros(grid.size, dtype=bool)
     have[idx - idx[0]] = True
     holes = int(np.count_nonzero(np.diff(have.astype(np.int8)) == -1))
     out = np.interp(grid, idx, vals) if not have.all() else vals
-    return np.asarray(out, dtype=float), have, holes
+    return np.asarray(out, dtype=float), have, holes, int(idx[0])
 
 
 def band_weights(f: F64, band_hz: tuple[float, float]) -> F64:
@@ -237,7 +238,7 @@ def integrate_heave(acc_up: F64, rate_hz: float, band_hz: tuple[float, float]) -
     The record is mirrored at both ends over two periods of the band's lower edge (so
     the ends meet without a step), tapered over the mirrored part and zero-padded to
     twice its length (so the FFT's circular wrap-around cannot fold one end into the
-    other); the first and last ~1 / f1 seconds are still less certain than the rest."""
+    other); the first and last ~SETTLE_PERIODS / f1 seconds are less certain than the rest."""
     from scipy.fft import irfft, next_fast_len, rfft, rfftfreq
 
     x = np.asarray(acc_up, dtype=float)
@@ -316,18 +317,17 @@ def analyse(path: str | Path, settings: WaveSettings | None = None,
     settings.check(rate)
     span_s, count = _decoded_span(run)
     per_window = round(settings.window_s * rate)
-    if span_s < settings.window_s:
+    d = run[TOPIC_DECODED]
+    up = vertical_up(run.gravity)
+    acc_up, have, holes, first = fill_holes(d.sample_index, np.asarray(d["acc"]) @ up)
+    n_win = acc_up.size // per_window
+    if n_win == 0:  # (non-finite samples at the ends do not count)
         raise LabInputError(
             f"{run.path}: too short for the window: {span_s:.1f} s of decoded data "
             f"({count} samples at {rate:g} Hz); a {settings.window_s:g} s window needs "
             f"{settings.window_s:g} s ({per_window} samples). Record longer, or shorten "
             f"--window (at least --segment {settings.segment_s:g} s; Hs wants many waves)")
-    d = run[TOPIC_DECODED]
-    up = vertical_up(run.gravity)
-    acc_up, have, holes = fill_holes(d.sample_index, np.asarray(d["acc"]) @ up)
-    first = int(d.sample_index.min())
     missing = int((~have).sum())
-    n_win = acc_up.size // per_window
     result = WavesResult(path=run.path, rate_hz=rate, up=up, settings=settings,
                          record_s=acc_up.size / rate, samples=count, missing=missing,
                          holes=holes)

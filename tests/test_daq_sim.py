@@ -125,7 +125,7 @@ def test_duration_ends_with_eof() -> None:
     ("sim://nowhere", "unknown scenario 'nowhere' (known: paper-table1"),
     ("sim://rest?dead=12", "dead='12'"),
     ("sim://rest?tau=0", "tau=0.0"),
-    ("sim://rest?speed=2", "unknown option 'speed'"),
+    ("sim://rest?velocity=2", "unknown option 'velocity'"),
 ])
 def test_bad_sim_urls(url: str, part: str) -> None:
     with pytest.raises(SourceURLError, match="form: sim://") as err:

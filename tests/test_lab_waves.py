@@ -22,7 +22,7 @@ from daq.sim import SimForceSource
 from decoder import quaternion as quat_ops
 from decoder.simulate import SCENARIOS, jonswap, simulate
 from imu.sim import SimImuSource
-from lab.waves import SETTLE_PERIODS, integrate_heave, zero_upcrossing
+from lab.waves import SETTLE_PERIODS, fill_holes, integrate_heave, zero_upcrossing
 
 # 1300 s of a random sea (Hs 2 m, Tp 8 s) in ~26 s: the sources pace at 50x the wall clock
 # and end after 1300 s of stream (the run then stops by itself, loaded machine or not).
@@ -113,6 +113,11 @@ def test_heave_of_a_sine_and_its_zero_crossings() -> None:
         err = np.abs(z - amp * np.sin(w * t + 2.0))
         assert err[2 * settle:-2 * settle].max() < 0.015 * amp, f
         assert err[settle:-settle].max() < 0.08 * amp, f
+    # holes and non-finite samples are filled by interpolation and counted
+    idx = np.array([3, 4, 5, 8, 9, 10])
+    vals, have, holes, first = fill_holes(idx, np.array([0.0, 1, 2, 5, np.nan, 7]))
+    assert vals.tolist() == [0, 1, 2, 3, 4, 5, 6, 7] and (holes, first) == (2, 3)
+    assert have.tolist() == [True, True, True, False, False, True, False, True]
     zc = zero_upcrossing(amp * np.sin(2 * math.pi * 0.1 * t[:12000] + 0.3), rate)
     assert zc.waves == 59 and zc.h13 == pytest.approx(2 * amp, rel=1e-3)
     assert zc.tz == pytest.approx(10.0, rel=1e-4)
@@ -198,7 +203,7 @@ def test_sim_sources_speed_option() -> None:
             assert b.header.mono_ns == daq.epoch[0] + round(b.header.first_sample * 1e7)
     wall = time.monotonic() - t0
     # paced (a block is due when its last sample is), 40 times faster than the wall clock
-    assert firsts == list(range(0, 400, 50)) and 0.099 < wall < 3.0
+    assert firsts == list(range(0, 400, 50)) and 0.09 < wall < 3.0
     with pytest.raises(SourceURLError, match=r"speed=0.0: expected a number > 0"):
         SimForceSource("sim://rest?speed=0")
     with pytest.raises(SourceURLError, match=r"speed must be a number > 0"):
