@@ -71,6 +71,12 @@ class Run:
         """Force sample times in s on the force sample clock (index / rate)."""
         return np.asarray(self[TOPIC_FORCES].sample_index / self.rate_hz, dtype=float)
 
+    def sim_scenario(self) -> Scenario | None:
+        """The simulated scenario (with its rest period) of a recording of the sim://
+        source, or None. Its `acc(t)` is the true ground-frame acceleration, analytic and
+        cheap; `sim_truth` also integrates the orientation."""
+        return sim_scenario(self.config)
+
     def sim_truth(self, sample_index: npt.NDArray[np.int64] | None = None) -> Motion | None:
         """The simulated motion at the force sample indices (or at `sample_index`), or
         None when the recording is not of the sim:// source."""
