@@ -615,7 +615,7 @@ def run_report(path: Path, out_dir: Path | None = None, *, preset: str | None = 
     except LabInputError as exc:
         bar.close()
         print(f"sixaxis report: {exc}", file=err)
-        return 1
+        return 2  # bad input, as for every lab tool (1: a failure while writing)
     except OSError as exc:
         bar.close()
         print(f"sixaxis report: {target}: cannot write: {exc.strerror or exc}", file=err)

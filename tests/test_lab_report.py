@@ -320,14 +320,14 @@ def test_report_without_matplotlib_still_writes_the_numbers(
 
 
 def _one_line_error(rc: int, out: str, err: str) -> str:
-    assert rc == 1 and out == ""
+    assert rc == 2 and out == ""
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("sixaxis report: "), err
     assert "Traceback" not in err
     return lines[0]
 
 
-def test_report_bad_input_is_one_line_and_exit_1(
+def test_report_bad_input_is_one_line_and_exit_2(
         daemon_recordings: RecordingFactory, tmp_path: Path,
         capsys: pytest.CaptureFixture[str]) -> None:
     rec = daemon_recordings.get()

@@ -127,7 +127,7 @@ def test_waves_bad_input_is_one_line(daemon_recordings: RecordingFactory, sea: P
                                      tmp_path: Path) -> None:
     short = daemon_recordings.get()  # the default 6 s run
     p = sixaxis("waves", str(short), "-o", str(tmp_path / "s"))
-    assert p.returncode == 1 and p.stdout == ""
+    assert p.returncode == 2 and p.stdout == ""
     (line,) = p.stderr.strip().splitlines()
     assert "too short for the window" in line and "needs 1200 s" in line and "--window" in line
     cut = tmp_path / "cut.mcap"
@@ -135,15 +135,15 @@ def test_waves_bad_input_is_one_line(daemon_recordings: RecordingFactory, sea: P
     cut.write_bytes(data[: len(data) // 2])
     p = sixaxis("waves", str(cut))
     (line,) = p.stderr.strip().splitlines()
-    assert p.returncode == 1 and "truncated recording" in line and "sixaxis recover" in line
+    assert p.returncode == 2 and "truncated recording" in line and "sixaxis recover" in line
     for args, what in ((["--band", "0.04", "60"], "Nyquist"),
                        (["--segment", "10"], "--segment 10"),
                        (["--window", "100"], "longer than the window")):
         p = sixaxis("waves", str(sea), "-o", str(tmp_path / "b"), *args)
         (line,) = p.stderr.strip().splitlines()
-        assert p.returncode == 1 and what in line, line
+        assert p.returncode == 2 and what in line, line
     p = sixaxis("waves", str(tmp_path / "absent.mcap"))
-    assert p.returncode == 1 and "no such file" in p.stderr
+    assert p.returncode == 2 and "no such file" in p.stderr
 
 
 def test_waves_without_decoded_topic(tmp_path: Path) -> None:
@@ -170,7 +170,7 @@ def test_waves_without_decoded_topic(tmp_path: Path) -> None:
     (path,) = sorted((tmp_path / "rec").glob("*.mcap"))
     p = sixaxis("waves", str(path))
     (line,) = p.stderr.strip().splitlines()
-    assert p.returncode == 1 and "no decoded topic" in line and "decoder was not running" in line
+    assert p.returncode == 2 and "no decoded topic" in line and "decoder was not running" in line
 
 
 def test_jonswap_scenario_has_its_hs_and_no_mean_rate() -> None:

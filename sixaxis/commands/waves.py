@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         if progress.done:  # end a bar already drawn; nothing to report otherwise
             progress.close()
         print(f"sixaxis waves: {exc}", file=sys.stderr)
-        return 1
+        return 2  # bad input, as for every lab tool (1: a failure while writing)
     progress.close()
     out = Path(args.output) if args.output else Path(f"{Path(args.file).stem}-waves")
     try:
