@@ -101,6 +101,27 @@ def open_run(path: str | Path, need: Iterable[str] = (TOPIC_FORCES,),
     `preset` overrides the sensor preset stored in the file (a wrong one is an error
     naming the known presets)."""
     p = Path(path)
+    facts, cfg, model = open_facts(p, allow_truncated=allow_truncated, preset=preset)
+    needed = list(dict.fromkeys(need))
+    topics = list(dict.fromkeys([*needed, *want]))
+    try:
+        data = reader.load(p, topics=topics, allow_truncated=allow_truncated)
+    except reader.RecordingError as exc:
+        raise LabInputError(str(exc).splitlines()[0]) from None
+    for t in needed:
+        if t not in data or len(data[t]) == 0:
+            raise LabInputError(_missing(p, t))
+    rate = _rate_of(p, allow_truncated)
+    return Run(path=p, info=facts, config=cfg, model=model, rate_hz=rate, topics=data)
+
+
+def open_facts(path: str | Path, need: Iterable[str] = (), *, allow_truncated: bool = False,
+               preset: str | None = None) -> tuple[reader.RecordingInfo, DaemonConfig,
+                                                   SensorModel]:
+    """The checks of `open_run` without loading any topic, for tools that stream a file:
+    its facts (summary, metadata, attachments), stored configuration and sensor model.
+    A topic of `need` without messages (by the summary's counts) is an error."""
+    p = Path(path)
     if not p.exists():
         raise LabInputError(f"{p}: no such file")
     if p.is_dir():
@@ -117,17 +138,10 @@ def open_run(path: str | Path, need: Iterable[str] = (TOPIC_FORCES,),
         raise LabInputError(f"{p}: cannot read: {exc.strerror or exc}") from None
     cfg = _config_of(p, facts)
     model = _model_of(p, preset or cfg.sensor.preset, preset is not None)
-    needed = list(dict.fromkeys(need))
-    topics = list(dict.fromkeys([*needed, *want]))
-    try:
-        data = reader.load(p, topics=topics, allow_truncated=allow_truncated)
-    except reader.RecordingError as exc:
-        raise LabInputError(str(exc).splitlines()[0]) from None
-    for t in needed:
-        if t not in data or len(data[t]) == 0:
+    for t in dict.fromkeys(need):
+        if facts.message_counts.get(t, 0) == 0:
             raise LabInputError(_missing(p, t))
-    rate = _rate_of(p, allow_truncated)
-    return Run(path=p, info=facts, config=cfg, model=model, rate_hz=rate, topics=data)
+    return facts, cfg, model
 
 
 def _config_of(p: Path, facts: reader.RecordingInfo) -> DaemonConfig:
