@@ -129,6 +129,9 @@ def open_facts(path: str | Path, need: Iterable[str] = (), *, allow_truncated: b
     try:
         complete = reader.is_complete(p)
         if not complete and not allow_truncated:
+            with open(p, "rb") as f:
+                if f.read(len(reader.MAGIC)) != reader.MAGIC:
+                    raise LabInputError(f"{p}: not an MCAP file (bad magic)")
             raise LabInputError(
                 f"{p}: truncated recording (no footer); run `sixaxis recover {p}` first")
         facts = reader.info(p, allow_truncated=allow_truncated)

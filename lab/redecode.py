@@ -539,7 +539,10 @@ class _Tracker:
         self.done_files += 1
         self.done_bytes += self.sizes.get(res["source"], 0)
         self._label()
-        self.show()
+        if self.done_files < len(self.sources):
+            self.show()
+        elif self.progress is not None:  # the last state is drawn once, by close()
+            self.progress.done = float(self.done_bytes)
 
     def show(self, running: Iterable[str] = (), extra: int = 0) -> None:
         if self.progress is None:
@@ -585,7 +588,8 @@ def run_local(sources: list[Path], out_dir: Path, opts: Options, *, jobs: int = 
                                             return_when=cf.FIRST_COMPLETED)
                 for fut in finished:
                     track.finished(_result_of(fut, futures[fut], out_dir))
-                track.show(running=[futures[f] for f in pending if f.running()])
+                if pending:
+                    track.show(running=[futures[f] for f in pending if f.running()])
         except BaseException:
             for fut in pending:
                 fut.cancel()
@@ -639,8 +643,8 @@ def run_dask(sources: list[Path], out_dir: Path, opts: Options, address: str, *,
                 except Exception as exc:  # the worker died, or the task was lost
                     track.finished(_lost(futures[fut], out_dir,
                                          f"dask task failed ({type(exc).__name__}: {exc})"))
-            track.show(running=[futures[f] for f in pending])
             if pending:
+                track.show(running=[futures[f] for f in pending])
                 time.sleep(POLL_S / 5)
     return track.results
 

@@ -1,0 +1,348 @@
+"""sixaxis redecode (lab.redecode) on recordings made by the daemon itself."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from recordings import RecordingFactory
+
+import decoder
+from config.presets import load_model
+from lab import redecode as rd
+from recording import reader
+from recording.writer import Recorder
+from sixaxis import cli
+from wire import codec
+
+ROOT = Path(__file__).resolve().parents[1]
+DECODER_TOPICS = ("decoded", "view")
+ARRAYS = ("acc", "eps", "quat", "body_rate", "residuals", "specific_force", "eps_body")
+
+
+@pytest.fixture(scope="module")
+def rec(daemon_recordings: RecordingFactory) -> Path:
+    return daemon_recordings.get()
+
+
+def _copies(src: Path, folder: Path, n: int) -> list[Path]:
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for i in range(n):
+        p = folder / f"run{i}.mcap"
+        shutil.copy(src, p)
+        out.append(p)
+    return out
+
+
+def _one(src: Path, out: Path, **opts: str) -> dict[str, Any]:
+    options = rd.check_options(rd.Options(**opts))
+    [res] = rd.run_local([src], out, options, jobs=1)
+    assert res["status"] == "done", res
+    return res
+
+
+def _records(path: Path) -> dict[str, Any]:
+    """Everything of a file as the mcap reader sees it, CRCs validated."""
+    with open(path, "rb") as f:
+        r = make_reader(f, validate_crcs=True)
+        summary = r.get_summary()
+        assert summary is not None
+        channels = {c.topic: (c.message_encoding, dict(c.metadata),
+                              summary.schemas[c.schema_id].name,
+                              summary.schemas[c.schema_id].encoding,
+                              summary.schemas[c.schema_id].data)
+                    for c in summary.channels.values()}
+        msgs = [(ch.topic, m.log_time, m.publish_time, m.sequence, m.data)
+                for _s, ch, m in r.iter_messages(log_time_order=True)]
+        meta = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+        atts = {a.name: bytes(a.data) for a in r.iter_attachments()}
+    return {"channels": channels, "messages": msgs, "metadata": meta, "attachments": atts}
+
+
+def _is_decoder_message(topic: str, data: bytes) -> bool:
+    if topic in DECODER_TOPICS:
+        return True
+    return topic == "status" and codec.decode(topic, data).component == "decoder"
+
+
+def _kept(records: dict[str, Any]) -> list[Any]:
+    return [m for m in records["messages"] if not _is_decoder_message(m[0], m[4])]
+
+
+def _decoded(path: Path) -> reader.TopicData:
+    return reader.load(path, topics=["decoded"])["decoded"]
+
+
+def test_raw_topics_copied_byte_for_byte_decoded_replaced_and_recorded(
+        rec: Path, tmp_path: Path) -> None:
+    res = _one(rec, tmp_path / "out", attitude="integrate")
+    out = tmp_path / "out" / rec.name
+    a, b = _records(rec), _records(out)
+    # every message that is not the decoder's: same payload, times, sequence, order
+    raw = _kept(a)
+    assert {m[0] for m in raw} >= {"raw/forces", "raw/imu", "status"}
+    assert _kept(b) == raw
+    assert b["channels"] == a["channels"]  # topics, encodings, schemas, channel metadata
+    for name, data in a["attachments"].items():
+        assert b["attachments"][name] == data
+    assert b["metadata"]["sixaxis.recording"] == a["metadata"]["sixaxis.recording"]
+    # the decoder's messages replaced: as many samples, by the new attitude mode
+    old, new = _decoded(rec), _decoded(out)
+    np.testing.assert_array_equal(new.sample_index, old.sample_index)
+    assert set(new["attitude"]) == {"integrate"} and set(old["attitude"]) == {"fused"}
+    assert not np.array_equal(new["quat"], old["quat"])
+    views = [m for m in b["messages"] if m[0] == "view"]
+    assert len(views) == len([m for m in a["messages"] if m[0] == "view"])
+    status = [codec.decode("status", m[4]) for m in b["messages"] if m[0] == "status"]
+    mine = [s for s in status if s.component == "decoder"]
+    assert mine and mine[-1].counters["samples_out"] == len(new.sample_index)
+    assert [s.header.seq for s in mine] == list(range(len(mine)))
+    # ... equal to a direct decode of the same forces (the split does not matter)
+    forces = reader.load(rec, topics=["raw/forces"])["raw/forces"]
+    model = load_model("paper-sim")
+    ref = decoder.decode(model, forces.newtons(), 1000.0, attitude="integrate")
+    for key in ARRAYS:
+        np.testing.assert_allclose(new[key], getattr(ref, key), rtol=0, atol=1e-9, err_msg=key)
+    # what was used, in the file
+    meta = b["metadata"]["sixaxis.redecode"]
+    assert meta["method"] == "magnus4" and meta["attitude"] == "integrate"
+    assert meta["preset"] == "paper-sim" and meta["calibration_sha256"] == ""
+    assert meta["source_file"] == str(rec.resolve())
+    assert meta["sixaxis_version"] == rd._version() != ""
+    assert res["seconds"] == pytest.approx(len(forces.sample_index) / 1000.0)
+
+
+def test_same_options_reproduce_the_live_decoder(rec: Path, tmp_path: Path) -> None:
+    """Fused, as recorded: the IMU put on the force clock as the service does live."""
+    live = [m for m in reader.iter_messages(rec, topics=["status"]) if m.component == "decoder"]
+    c = live[-1].counters
+    if c["imu.wait_expired"] or c["gaps"] or c["imu.late"]:
+        pytest.skip(f"the live decoder did not get every IMU sample in time here: {c}")
+    _one(rec, tmp_path / "out")
+    old, new = _decoded(rec), _decoded(tmp_path / "out" / rec.name)
+    np.testing.assert_array_equal(new.sample_index, old.sample_index)
+    assert set(new["attitude"]) == {"fused"}
+    for key in (*ARRAYS, "attitude_sigma", "flags"):
+        np.testing.assert_array_equal(new[key], old[key], err_msg=key)
+
+
+def test_calibration_method_and_preset(rec: Path, tmp_path: Path) -> None:
+    forces = reader.load(rec, topics=["raw/forces"])["raw/forces"]
+    scale = forces["scale_n_per_v"][0] * np.linspace(0.9, 1.1, 12)
+    offset = np.linspace(-0.01, 0.01, 12)
+    cal = tmp_path / "cal.toml"
+    cal.write_text("".join(f"[[channels]]\nsensitivity_n_per_v = {float(s)!r}\n"
+                           f"offset_v = {float(o)!r}\n"
+                           for s, o in zip(scale, offset, strict=True)))
+    _one(rec, tmp_path / "out", method="paper", calibration=str(cal), preset="prototype")
+    out = tmp_path / "out" / rec.name
+    new = _decoded(out)
+    assert set(new["attitude"]) == {"integrate"}  # what the paper's method has
+    newtons = (forces["volts"] - offset) * scale
+    ref = decoder.decode(load_model("prototype"), newtons, 1000.0, method="paper")
+    for key in ("acc", "eps", "quat", "body_rate"):
+        np.testing.assert_allclose(new[key], getattr(ref, key), rtol=0, atol=1e-9, err_msg=key)
+    facts = reader.info(out)
+    meta = facts.metadata["sixaxis.redecode"]
+    assert (meta["method"], meta["attitude"], meta["preset"]) == ("paper", "integrate",
+                                                                  "prototype")
+    assert meta["calibration_path"] == str(cal.resolve())
+    assert meta["calibration_sha256"] == hashlib.sha256(cal.read_bytes()).hexdigest()
+    assert facts.attachments[rd.CALIBRATION_ATTACHMENT] == cal.read_bytes()
+    assert facts.calibration_text == reader.info(rec).calibration_text  # the acquisition's
+
+
+def test_rerun_skips_what_is_done_and_redoes_other_options(rec: Path, tmp_path: Path) -> None:
+    src = _copies(rec, tmp_path / "in", 1)[0]
+    out = tmp_path / "out"
+    _one(src, out, attitude="integrate")
+    target = out / src.name
+    before = target.stat().st_mtime_ns
+    [again] = rd.run_local([src], out, rd.check_options(rd.Options(attitude="integrate")))
+    assert again["status"] == "skipped" and target.stat().st_mtime_ns == before
+    _one(src, out, attitude="fused")  # other options: redone, in place
+    assert reader.info(target).metadata["sixaxis.redecode"]["attitude"] == "fused"
+    assert set(_decoded(target)["attitude"]) == {"fused"}
+    # an output that is complete but of another source file state is redone too
+    os.utime(src, ns=(before, before))
+    [third] = rd.run_local([src], out, rd.check_options(rd.Options(attitude="fused")))
+    assert third["status"] == "done"
+    # a file of that name that redecode did not write is never overwritten
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(rec, other / src.name)
+    [res] = rd.run_local([src], other, rd.Options())
+    assert res["status"] == "error" and "not an output of sixaxis redecode" in res["error"]
+    assert (other / src.name).read_bytes() == rec.read_bytes()
+
+
+class _Crash(BaseException):
+    """Stands in for a crash (or Ctrl-C) in the middle of writing a file."""
+
+
+def test_a_crash_mid_file_leaves_no_file_under_the_final_name(
+        rec: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    src = _copies(rec, tmp_path / "in", 1)[0]
+    out = tmp_path / "out"
+    _one(src, out, attitude="integrate")  # an earlier output, of other options
+    target = out / src.name
+    earlier = target.read_bytes()
+    calls = {"n": 0}
+    real_add = rd.Writer.add_message
+
+    def crashing(self: Any, *args: Any, **kwargs: Any) -> None:
+        calls["n"] += 1
+        if calls["n"] == 300:
+            raise _Crash
+        real_add(self, *args, **kwargs)
+
+    monkeypatch.setattr(rd.Writer, "add_message", crashing)
+    with pytest.raises(_Crash):
+        rd.run_local([src], out, rd.check_options(rd.Options(attitude="fused")), jobs=1)
+    assert target.read_bytes() == earlier  # the complete earlier file, untouched
+    assert not rd.partial_path(target).exists()
+    monkeypatch.undo()
+    [res] = rd.run_local([src], out, rd.check_options(rd.Options(attitude="fused")), jobs=1)
+    assert res["status"] == "done" and reader.is_complete(target)
+    assert reader.info(target).metadata["sixaxis.redecode"]["attitude"] == "fused"
+
+
+def _workers(pid: int) -> list[int]:
+    """The pool's worker processes among the children of `pid` (not its resource tracker)."""
+    try:
+        children = [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+    out = []
+    for c in children:
+        try:
+            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes():
+                out.append(c)
+        except OSError:
+            pass
+    return out
+
+
+def test_killed_workers_leave_only_complete_files_and_a_rerun_finishes(
+        rec: Path, tmp_path: Path) -> None:
+    """The CLI over a folder, 2 worker processes, killed with SIGKILL mid-file."""
+    sources = _copies(rec, tmp_path / "in", 4)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "sixaxis.cli", "redecode", str(tmp_path / "in"), "-o", str(out),
+           "-j", "2", "--attitude", "integrate", "-q"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    killed: list[int] = []
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None and not killed:
+        if any(p.name.endswith(rd.PARTIAL_SUFFIX) for p in out.glob("*")):
+            for pid in _workers(proc.pid):
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                    killed.append(pid)
+                except ProcessLookupError:
+                    pass
+        time.sleep(0.002)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert killed, f"no partial file seen: {proc.returncode} {stdout} {stderr}"
+    assert proc.returncode == 1, stderr
+    assert "worker process died" in stderr and "Traceback" not in stderr
+    finals = [p for p in out.glob("*.mcap")]
+    assert len(finals) < len(sources)  # interrupted mid-way
+    for p in finals:
+        assert reader.is_complete(p)  # whatever has the final name is complete
+        assert reader.info(p).metadata["sixaxis.redecode"]["attitude"] == "integrate"
+    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert again.returncode == 0, again.stderr
+    assert f"{len(sources) - len(finals)} re-decoded, {len(finals)} up to date" in again.stdout
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in sources)
+    reference = out / "reference"
+    _one(sources[0], reference, attitude="integrate")
+    for p in sources:  # the same bytes as an uninterrupted run, but for the source name
+        assert _kept(_records(out / p.name)) == _kept(_records(reference / sources[0].name))
+        np.testing.assert_array_equal(_decoded(out / p.name)["quat"],
+                                      _decoded(reference / sources[0].name)["quat"])
+
+
+def test_dask_local_cluster_gives_the_same_files(rec: Path, tmp_path: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    sources = _copies(rec, tmp_path / "in", 2)
+    opts = rd.check_options(rd.Options(attitude="integrate"))
+    local = rd.run_local(sources, tmp_path / "local", opts, jobs=1)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        results = rd.run_dask(sources, tmp_path / "dask", opts, cluster.scheduler_address)
+        assert sorted(r["status"] for r in results) == ["done", "done"]
+        again = rd.run_dask(sources, tmp_path / "dask", opts, cluster.scheduler_address)
+        assert [r["status"] for r in again] == ["skipped", "skipped"]
+    assert {r["status"] for r in local} == {"done"}
+    for p in sources:  # byte for byte: nothing in a file depends on where or when it ran
+        assert (tmp_path / "dask" / p.name).read_bytes() == (tmp_path / "local" / p.name
+                                                              ).read_bytes()
+
+
+def _cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
+    code = cli.main(["redecode", *args, "-q"])
+    err = capsys.readouterr().err
+    lines = [x for x in err.splitlines() if x.startswith("sixaxis redecode:")]
+    assert "Traceback" not in err
+    return code, "\n".join(lines)
+
+
+def _without_forces(rec: Path, dest: Path) -> Path:
+    """A recording of the same run with no raw/forces messages (acquisition not recorded)."""
+    facts = reader.info(rec)
+    with Recorder(dest, config_text=facts.config_text,
+                  calibration_text=facts.calibration_text) as r:
+        for raw in reader.iter_raw(rec, topics=["raw/imu", "status"]):
+            r.write(raw.topic, raw.payload, raw.log_time_ns, raw.publish_time_ns, raw.sequence)
+        path = r.current_path
+    assert path is not None
+    return path
+
+
+def test_bad_input_gets_one_line_errors(rec: Path, tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "out")
+    code, err = _cli(capsys, str(rec), "-o", out, "--method", "euler")
+    assert code == 2 and err == ("sixaxis redecode: --method 'euler': unknown decoding method "
+                                 "(known: magnus4, paper, default)")
+    code, err = _cli(capsys, str(rec), "-o", out, "--preset", "nope")
+    assert code == 2 and "--preset 'nope': unknown sensor preset (known: paper-sim" in err
+    code, err = _cli(capsys, str(rec), "-o", out, "--attitude", "fused", "--method", "paper")
+    assert code == 2 and "--attitude fused needs --method magnus4" in err
+    bad_cal = tmp_path / "bad.toml"
+    bad_cal.write_text("[[channels]]\nsensitivity_n_per_v = 0\n")
+    code, err = _cli(capsys, str(rec), "-o", out, "--calibration", str(bad_cal))
+    assert code == 2 and err.count("\n") == 0 and f"--calibration {bad_cal}: channels" in err
+    code, err = _cli(capsys, str(tmp_path / "absent.mcap"), "-o", out)
+    assert code == 2 and "absent.mcap: no such file or folder" in err
+    # per file: the others still run, each failure one line naming the file and the cause
+    files = tmp_path / "in"
+    files.mkdir()
+    data = rec.read_bytes()
+    (files / "cut.mcap").write_bytes(data[: len(data) // 2])
+    (files / "text.mcap").write_text("not a recording\n")
+    _without_forces(rec, files / "noforces")
+    shutil.copy(rec, files / "good.mcap")
+    for p in (files / "noforces").glob("*.mcap"):
+        p.rename(files / "noforces.mcap")
+    code, err = _cli(capsys, str(files), "-o", out, "-j", "1", "--attitude", "integrate")
+    lines = err.splitlines()
+    assert code == 1 and len(lines) == 3, err
+    assert (f"sixaxis redecode: error: {files / 'cut.mcap'}: truncated recording (no footer); "
+            f"run `sixaxis recover {files / 'cut.mcap'}` first") in lines
+    assert any("noforces.mcap: no raw/forces topic" in x for x in lines)
+    assert any("text.mcap: not an MCAP file" in x for x in lines)
+    assert sorted(p.name for p in Path(out).iterdir()) == ["good.mcap"]
