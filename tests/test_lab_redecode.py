@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -235,12 +236,12 @@ def _workers(pid: int) -> list[int]:
 
 
 def test_killed_workers_leave_only_complete_files_and_a_rerun_finishes(
-        rec: Path, tmp_path: Path) -> None:
+        rec: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """The CLI over a folder, 2 worker processes, killed with SIGKILL mid-file."""
     sources = _copies(rec, tmp_path / "in", 4)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "sixaxis.cli", "redecode", str(tmp_path / "in"), "-o", str(out),
-           "-j", "2", "--attitude", "integrate", "-q"]
+    args = ["redecode", str(tmp_path / "in"), "-o", str(out), "--attitude", "integrate", "-q"]
+    cmd = [sys.executable, "-m", "sixaxis.cli", *args, "-j", "2"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     killed: list[int] = []
@@ -263,9 +264,10 @@ def test_killed_workers_leave_only_complete_files_and_a_rerun_finishes(
     for p in finals:
         assert reader.is_complete(p)  # whatever has the final name is complete
         assert reader.info(p).metadata["sixaxis.redecode"]["attitude"] == "integrate"
-    again = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240)
-    assert again.returncode == 0, again.stderr
-    assert f"{len(sources) - len(finals)} re-decoded, {len(finals)} up to date" in again.stdout
+    # the rerun (here in this process, one file at a time) does what is left
+    assert cli.main([*args, "-j", "1"]) == 0
+    assert (f"{len(sources) - len(finals)} re-decoded, {len(finals)} up to date"
+            in capsys.readouterr().out)
     assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in sources)
     reference = out / "reference"
     _one(sources[0], reference, attitude="integrate")
@@ -346,3 +348,12 @@ def test_bad_input_gets_one_line_errors(rec: Path, tmp_path: Path,
     assert any("noforces.mcap: no raw/forces topic" in x for x in lines)
     assert any("text.mcap: not an MCAP file" in x for x in lines)
     assert sorted(p.name for p in Path(out).iterdir()) == ["good.mcap"]
+
+
+def test_the_python_example_of_the_docs_runs(rec: Path, tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    text = (ROOT / "docs" / "redecode.md").read_text()
+    [code] = re.findall(r"```python\n(.*?)```", text, re.S)
+    exec(code, {"IN": str(rec), "OUT": tmp_path / "out"})
+    assert f"{tmp_path / 'out' / rec.name}: " in capsys.readouterr().out
+    assert set(_decoded(tmp_path / "out" / rec.name)["attitude"]) == {"integrate"}
