@@ -14,7 +14,9 @@ measures, as the median of `--repeats` runs in this one process:
   (fused attitude) and with `--attitude integrate`;
 - the command as a user runs it, `sixaxis redecode IN -o OUT --force` with `-j 1` and
   with `-j 2` (two spawned worker processes), each run's process start, imports and
-  kernel load included (they are paid once per run, by every worker).
+  kernel load included (they are paid once per run, by every worker);
+- what the machine gives two processes at the time: two `-j 1` commands at once, on
+  half the files each (on a shared machine the second core may be someone else's).
 """
 
 from __future__ import annotations
@@ -105,13 +107,25 @@ def main() -> int:
         t_fused = median_time(redecode(1), args.repeats)
         t_integrate = median_time(redecode(1, "integrate"), args.repeats)
 
-        def command(jobs: int) -> Callable[[], None]:
+        def command(jobs: int) -> Callable[[], object]:
             cmd = [sys.executable, "-m", "sixaxis.cli", "redecode", str(folder), "-o",
                    str(out), "--force", "-q", "-j", str(jobs)]
             return lambda: subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
 
+        def pair() -> None:
+            """Two independent `-j 1` commands at once, half the files each: what the
+            machine gives two processes right now (other jobs share it)."""
+            half = len(files) // 2
+            procs = [subprocess.Popen([sys.executable, "-m", "sixaxis.cli", "redecode",
+                                       *map(str, part), "-o", str(out), "--force", "-q",
+                                       "-j", "1"], cwd=ROOT, stdout=subprocess.DEVNULL)
+                     for part in (files[:half], files[half:])]
+            if any(p.wait() for p in procs):
+                raise SystemExit("sixaxis redecode failed")
+
         t_cli1 = median_time(command(1), args.repeats)
         t_cli2 = median_time(command(2), args.repeats)
+        t_pair = median_time(pair, args.repeats)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -123,6 +137,7 @@ def main() -> int:
         ("re-decode on one core, `--attitude integrate`, in process", t_integrate),
         ("`sixaxis redecode -j 1` (fused), process start included", t_cli1),
         ("`sixaxis redecode -j 2` (fused), process and worker start included", t_cli2),
+        ("two `sixaxis redecode -j 1` at once, half the files each", t_pair),
     ]
     print(f"{args.copies} files x {data_s / args.copies:.1f} s of 1 kHz data "
           f"({size_mb:.1f} MB), median of {args.repeats}; {os.cpu_count()} cores ({cpu}), "
@@ -133,8 +148,9 @@ def main() -> int:
     for name, t in rows:
         print(f"| {name} | {t:.2f} | {data_s / t:.0f} | {t / t_read:.1f} |")
     print()
-    print(f"the command on both cores against one: {t_cli1 / t_cli2:.2f}x; its start "
-          f"(process, imports, kernels): ~{t_cli1 - t_fused:.1f} s")
+    print(f"the command on both cores against one: {t_cli1 / t_cli2:.2f}x (two independent "
+          f"commands: {t_cli1 / t_pair:.2f}x); its start (process, imports, kernels): "
+          f"~{t_cli1 - t_fused:.1f} s")
     rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
                          capture_output=True, text=True).stdout.strip()
     print(f"(commit {rev})")
