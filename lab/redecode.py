@@ -34,6 +34,7 @@ import json
 import logging
 import multiprocessing
 import os
+import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -578,23 +579,61 @@ def run_local(sources: list[Path], out_dir: Path, opts: Options, *, jobs: int = 
         return track.results
     # spawn: fresh workers, nothing inherited from this process's threads or state
     ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=min(jobs, len(sources)), mp_context=ctx) as pool:
-        futures = {pool.submit(redecode_file, str(s), str(out_dir), force=force, **plain): str(s)
-                   for s in sources}
-        pending = set(futures)
-        try:
-            while pending:
-                finished, pending = cf.wait(pending, timeout=POLL_S,
-                                            return_when=cf.FIRST_COMPLETED)
-                for fut in finished:
-                    track.finished(_result_of(fut, futures[fut], out_dir))
-                if pending:
-                    track.show(running=[futures[f] for f in pending if f.running()])
-        except BaseException:
-            for fut in pending:
-                fut.cancel()
-            raise
+    pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(sources)), mp_context=ctx,
+                                  initializer=_worker_init)
+    futures = {pool.submit(redecode_file, str(s), str(out_dir), force=force, **plain): str(s)
+               for s in sources}
+    pending = set(futures)
+    try:
+        while pending:
+            finished, pending = cf.wait(pending, timeout=POLL_S, return_when=cf.FIRST_COMPLETED)
+            for fut in finished:
+                track.finished(_result_of(fut, futures[fut], out_dir))
+            if pending:
+                track.show(running=[futures[f] for f in pending if f.running()])
+    except BaseException:  # Ctrl-C (or a bug here): stop now, not after the queued files
+        running = [futures[f] for f in pending if f.running()]
+        _stop_workers(pool)
+        for name in running:
+            _remove_partial(partial_path(output_path(name, out_dir)))
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return track.results
+
+
+def _worker_init() -> None:
+    # Ctrl-C reaches the whole process group: the command stops its workers itself
+    # (_stop_workers), so that none goes on with the next queued file meanwhile.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _stop_workers(pool: cf.ProcessPoolExecutor) -> None:
+    """Terminate the pool's worker processes (Python 3.14 has terminate_workers)."""
+    stop = getattr(pool, "terminate_workers", None)
+    if stop is not None:
+        stop()
+        return
+    procs = list(getattr(pool, "_processes", {}).values())
+    for proc in procs:
+        proc.terminate()
+    for proc in procs:
+        proc.join(timeout=5)
+
+
+def _remove_partial(path: Path) -> None:
+    """Delete a partial output no process is writing any more (its lock is free)."""
+    try:
+        fd = os.open(path, os.O_WRONLY)
+    except OSError:
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        path.unlink(missing_ok=True)
+    except OSError:
+        pass  # still locked: another run writes it
+    finally:
+        os.close(fd)
 
 
 def _result_of(fut: cf.Future[dict[str, Any]], source: str, out_dir: Path) -> dict[str, Any]:

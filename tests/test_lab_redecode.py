@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import re
@@ -235,46 +236,73 @@ def _workers(pid: int) -> list[int]:
     return out
 
 
-def test_killed_workers_leave_only_complete_files_and_a_rerun_finishes(
-        rec: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """The CLI over a folder, 2 worker processes, killed with SIGKILL mid-file."""
-    sources = _copies(rec, tmp_path / "in", 4)
-    out = tmp_path / "out"
-    args = ["redecode", str(tmp_path / "in"), "-o", str(out), "--attitude", "integrate", "-q"]
-    cmd = [sys.executable, "-m", "sixaxis.cli", *args, "-j", "2"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    killed: list[int] = []
+def _start(cmd: list[str]) -> subprocess.Popen[str]:
+    # its own process group, with the default Ctrl-C action (a background job ignores it)
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+
+
+def _when_writing(proc: subprocess.Popen[str], out: Path) -> bool:
+    """Wait until a partial output exists (a file in the middle of being written)."""
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None and not killed:
+    while time.monotonic() < deadline and proc.poll() is None:
         if any(p.name.endswith(rd.PARTIAL_SUFFIX) for p in out.glob("*")):
-            for pid in _workers(proc.pid):
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                    killed.append(pid)
-                except ProcessLookupError:
-                    pass
+            return True
         time.sleep(0.002)
-    stdout, stderr = proc.communicate(timeout=120)
-    assert killed, f"no partial file seen: {proc.returncode} {stdout} {stderr}"
-    assert proc.returncode == 1, stderr
-    assert "worker process died" in stderr and "Traceback" not in stderr
-    finals = [p for p in out.glob("*.mcap")]
+    return False
+
+
+def _check_finals(out: Path, sources: list[Path]) -> list[Path]:
+    finals = sorted(out.glob("*.mcap"))
     assert len(finals) < len(sources)  # interrupted mid-way
     for p in finals:
         assert reader.is_complete(p)  # whatever has the final name is complete
         assert reader.info(p).metadata["sixaxis.redecode"]["attitude"] == "integrate"
+    return finals
+
+
+def test_interrupted_or_killed_runs_leave_only_complete_files_and_a_rerun_finishes(
+        rec: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The command over a folder with 2 worker processes: Ctrl-C mid-file, then its workers
+    killed with SIGKILL mid-file, then a rerun."""
+    sources = _copies(rec, tmp_path / "in", 5)
+    out = tmp_path / "out"
+    args = ["redecode", str(tmp_path / "in"), "-o", str(out), "--attitude", "integrate", "-q"]
+    cmd = [sys.executable, "-m", "sixaxis.cli", *args, "-j", "2"]
+    # Ctrl-C: the command stops its workers at once and removes their partial files
+    proc = _start(cmd)
+    assert _when_writing(proc, out), proc.communicate()
+    os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert stderr.strip().endswith("interrupted: finished files are complete; rerun to do "
+                                   "the rest") and "Traceback" not in stderr
+    assert not list(out.glob("*" + rd.PARTIAL_SUFFIX))
+    _check_finals(out, sources)
+    # kill -9 of the workers: the files they had are failed, one line each
+    proc = _start(cmd)
+    killed = []
+    if _when_writing(proc, out):
+        for pid in _workers(proc.pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+                killed.append(pid)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert killed, f"no partial file seen: {proc.returncode} {stdout} {stderr}"
+    assert proc.returncode == 1, stderr
+    assert "worker process died" in stderr and "Traceback" not in stderr
+    finals = _check_finals(out, sources)
     # the rerun (here in this process, one file at a time) does what is left
     assert cli.main([*args, "-j", "1"]) == 0
     assert (f"{len(sources) - len(finals)} re-decoded, {len(finals)} up to date"
             in capsys.readouterr().out)
     assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in sources)
-    reference = out / "reference"
+    reference = tmp_path / "reference"
     _one(sources[0], reference, attitude="integrate")
-    for p in sources:  # the same bytes as an uninterrupted run, but for the source name
-        assert _kept(_records(out / p.name)) == _kept(_records(reference / sources[0].name))
-        np.testing.assert_array_equal(_decoded(out / p.name)["quat"],
-                                      _decoded(reference / sources[0].name)["quat"])
+    want = _records(reference / sources[0].name)["messages"]
+    for p in sources:  # the same messages as an uninterrupted run
+        assert _records(out / p.name)["messages"] == want
 
 
 def test_dask_local_cluster_gives_the_same_files(rec: Path, tmp_path: Path) -> None:
