@@ -674,17 +674,21 @@ def run_dask(sources: list[Path], out_dir: Path, opts: Options, address: str, *,
                                 pure=False, **opts.plain())
             futures[fut] = str(src)
         pending = set(futures)
-        while pending:
-            for fut in [f for f in pending if f.done()]:
-                pending.discard(fut)
-                try:
-                    track.finished(fut.result())
-                except Exception as exc:  # the worker died, or the task was lost
-                    track.finished(_lost(futures[fut], out_dir,
-                                         f"dask task failed ({type(exc).__name__}: {exc})"))
-            if pending:
-                track.show(running=[futures[f] for f in pending])
-                time.sleep(POLL_S / 5)
+        try:
+            while pending:
+                for fut in [f for f in pending if f.done()]:
+                    pending.discard(fut)
+                    try:
+                        track.finished(fut.result())
+                    except Exception as exc:  # the worker died, or the task was lost
+                        track.finished(_lost(futures[fut], out_dir,
+                                             f"dask task failed ({type(exc).__name__}: {exc})"))
+                if pending:
+                    track.show(running=[futures[f] for f in pending])
+                    time.sleep(POLL_S / 5)
+        except BaseException:  # Ctrl-C: what has not started never will; what runs finishes
+            client.cancel(list(pending))
+            raise
     return track.results
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from ports import free_port
 from recordings import RecordingFactory
 
 import decoder
@@ -320,6 +321,10 @@ def test_dask_local_cluster_gives_the_same_files(rec: Path, tmp_path: Path) -> N
     for p in sources:  # byte for byte: nothing in a file depends on where or when it ran
         assert (tmp_path / "dask" / p.name).read_bytes() == (tmp_path / "local" / p.name
                                                               ).read_bytes()
+    with pytest.raises(rd.RedecodeError, match=r"^--dask tcp://127\.0\.0\.1:\d+: cannot "
+                       "reach the scheduler"):
+        rd.run_dask(sources, tmp_path / "none", opts, f"tcp://127.0.0.1:{free_port()}",
+                    timeout_s=1.0)
 
 
 def _cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:

@@ -40,7 +40,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="files decoded at once (default: one per core)")
     parser.add_argument("--dask", default="", metavar="ADDR",
                         help="run the per-file tasks on a dask.distributed scheduler, e.g. "
-                             "tcp://scheduler:8786 (pip install 'sixaxis[dask]')")
+                             "tcp://scheduler:8786, instead of -j processes here "
+                             "(pip install 'sixaxis[dask]')")
     parser.add_argument("--force", action="store_true",
                         help="redo outputs that are up to date")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress")
