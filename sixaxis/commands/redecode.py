@@ -6,16 +6,16 @@ import argparse
 import sys
 
 NAME = "redecode"
-HELP = ("re-decode recordings with another method, attitude mode, calibration or sensor "
-        "model: raw topics copied, decoded topics replaced (docs/redecode.md)")
+HELP = "re-decode recordings with another method, attitude, calibration or sensor model"
 
 EPILOG = """\
 Each IN (a recording, or a folder of them) gives OUT/<its name>; files run in parallel.
 Written as OUT/<name>.mcap.partial and renamed when complete: an interrupted run leaves
 no half file under the final name, and a rerun skips the outputs made from the same
 source with the same options.
+Raw topics are copied byte for byte, the decoded topics replaced (docs/redecode.md).
 exit codes: 0 every file re-decoded or up to date; 1 some file failed (one line each);
-2 bad options (nothing done)."""
+2 bad options (nothing done); 130 interrupted (Ctrl-C)."""
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
