@@ -577,8 +577,10 @@ def run_local(sources: list[Path], out_dir: Path, opts: Options, *, jobs: int = 
             track.finished(_task(src, out_dir, opts, force,
                                  progress=lambda b: track.show(extra=b)))
         return track.results
-    # spawn: fresh workers, nothing inherited from this process's threads or state
-    ctx = multiprocessing.get_context("spawn")
+    # forkserver: workers forked from a fresh single-threaded server, nothing inherited
+    # from this process's threads or state, that has loaded the decoder's kernels once
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["lab.redecode_preload"])
     pool = cf.ProcessPoolExecutor(max_workers=min(jobs, len(sources)), mp_context=ctx,
                                   initializer=_worker_init)
     futures = {pool.submit(redecode_file, str(s), str(out_dir), force=force, **plain): str(s)

@@ -221,17 +221,20 @@ def test_a_crash_mid_file_leaves_no_file_under_the_final_name(
     assert reader.info(target).metadata["sixaxis.redecode"]["attitude"] == "fused"
 
 
-def _workers(pid: int) -> list[int]:
-    """The pool's worker processes among the children of `pid` (not its resource tracker)."""
+def _children(pid: int) -> list[int]:
     try:
-        children = [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+        return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
     except OSError:
         return []
+
+
+def _workers(pid: int) -> list[int]:
+    """The pool's worker processes: the children of the command's forkserver."""
     out = []
-    for c in children:
+    for c in _children(pid):
         try:
-            if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes():
-                out.append(c)
+            if b"forkserver" in Path(f"/proc/{c}/cmdline").read_bytes():
+                out += _children(c)
         except OSError:
             pass
     return out
@@ -285,7 +288,7 @@ def test_interrupted_or_killed_runs_leave_only_complete_files_and_a_rerun_finish
     proc = _start(cmd)
     killed = []
     if _when_writing(proc, out):
-        for pid in _workers(proc.pid):
+        for pid in _workers(proc.pid):  # (a fork does not change /proc/PID/cmdline)
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
                 killed.append(pid)
