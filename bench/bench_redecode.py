@@ -13,7 +13,7 @@ measures, as the median of `--repeats` runs in this one process:
   decoder's kernels already loaded: the steady rate), with the recording's own options
   (fused attitude) and with `--attitude integrate`;
 - the command as a user runs it, `sixaxis redecode IN -o OUT --force` with `-j 1` and
-  with `-j 2` (two spawned worker processes), each run's process start, imports and
+  with `-j 2` (two worker processes), each run's process start, imports and
   kernel load included (they are paid once per run, by every worker);
 - what the machine gives two processes at the time: two `-j 1` commands at once, on
   half the files each (on a shared machine the second core may be someone else's).
