@@ -94,7 +94,11 @@ class AttitudeConfig:
     gyro_bias_dps: float = 1.0  # initial bias uncertainty (Table 3: zero error < 0.5)
     gyro_bias_walk_dps: float = 0.1  # bias random walk, deg/s per sqrt(s) (6 deg/s in 1 h)
     gyro_settle_samples: int = 20  # IMU samples after a start or gap before the gyro is used
-    mag_noise_rad: float = 0.02  # direction noise per sample, rad
+    # noise of the field direction per sample and axis (noise / |field|, rad); the yaw
+    # noise is this / the horizontal fraction of the field (0.5 at 60 deg inclination).
+    # imu.sim's assumed magnetometer: 0.3 uT on 50 uT = 0.006 (table3), 0.6 uT = 0.012
+    # (wt901); a little margin for what a simulation leaves out
+    mag_noise_rad: float = 0.008
     mag_learn_samples: int = 50  # samples averaged for the reference direction at the start
     # decoded angular acceleration
     alpha_bias_rad_s2: float = 1e-6  # initial uncertainty of an alpha_b offset (tare first)
@@ -147,7 +151,8 @@ class AttitudeConfig:
         Table-3 gyro the second is worse, docs/decoder.md)."""
         base = dict(gyro_range_dps=2000.0, gyro_noise_dps=0.1, gyro_bias_dps=5.0,
                     gyro_bias_walk_dps=3e-4, imu_bandwidth_hz=20.0, imu_filter_order=2,
-                    gyro_rel_error=0.002, motion_time_from_displacement=True)
+                    gyro_rel_error=0.002, motion_time_from_displacement=True,
+                    mag_noise_rad=0.014)
         base.update(changes)
         return cls(**base)  # type: ignore[arg-type]
 

@@ -524,9 +524,22 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
             mask[OM + i] = 1.0
             mask[BA + i] = 1.0
             mask[BG + i] = 1.0
+        # The measured angle is that of the horizontal field, which a tilt error moves
+        # too: with h_r the horizontal and d_r the vertical part of the reference
+        # direction, angle = (-gu + d_r / |h_r|^2 h_r) . dtheta (tan(inclination) per rad
+        # of tilt about h_r: 1.7 at 60 deg). Leaving that term out made the yaw sigma
+        # overconfident by the tilt error times 1.7. The direction noise (per axis, of
+        # the unit vector) becomes angle noise / |h_r|.
+        d_r = s[S_MREF] * gu[0] + s[S_MREF + 1] * gu[1] + s[S_MREF + 2] * gu[2]
+        hr2 = 0.0
+        for i in range(3):
+            hr2 += (s[S_MREF + i] - d_r * gu[i]) ** 2
+        hr2 = max(hr2, 1e-4)
         idx[0], idx[1], idx[2] = TH, TH + 1, TH + 2
-        val[0], val[1], val[2] = -gu[0], -gu[1], -gu[2]
-        _yaw_update(p, dx, idx, val, acc[A_MZ] / nm, cfg[C_MAG_VAR] / nm, mask, gu, bv)
+        for i in range(3):
+            val[i] = -gu[i] + d_r / hr2 * (s[S_MREF + i] - d_r * gu[i])
+        _yaw_update(p, dx, idx, val, acc[A_MZ] / nm, cfg[C_MAG_VAR] / (hr2 * nm), mask,
+                    gu, bv)
     # -- injection
     th = np.empty(3)
     for i in range(3):
