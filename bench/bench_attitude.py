@@ -25,6 +25,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +36,7 @@ from config.presets import load_model
 from daq.charge_amp import ChargeAmpParams
 from decoder import quaternion as quat_ops
 from decoder.attitude import AttitudeConfig
+from decoder.metrics import attitude_error
 from decoder.simulate import SCENARIOS, Motion, MotionStream
 from imu.sim import ImuErrorModel, ImuSimulator
 
@@ -45,7 +47,14 @@ REST_S = 10.0  # IMU data at rest given to imufusion before the run (gyro offset
 
 
 # the filter's model of each simulated IMU (what a user would take from its datasheet)
-FILTER_CONFIG = {"table3": AttitudeConfig, "wt901": AttitudeConfig.wt901}
+FILTER_CONFIG: dict[str, Callable[[], AttitudeConfig]] = {
+    "table3": AttitudeConfig,
+    # the same IMU with its zero instability read as 6 deg/h (a Gauss-Markov bias): the
+    # filter is told its short-term bias walk
+    "table3-dph": lambda: AttitudeConfig(
+        gyro_bias_walk_dps=ImuErrorModel.table3_dph().gyro_bias_walk_dps()),
+    "wt901": AttitudeConfig.wt901,
+}
 
 
 @dataclass
@@ -83,14 +92,6 @@ def make_case(name: str, seconds: float, noise_v: float, seed: int,
         pre = ImuSimulator(IMU_RATE, ImuErrorModel.preset(kind), seed=seed).apply(rest)
         imu_rest[kind] = (pre.gyro, pre.acc, pre.mag)
     return Case(motion, forces, noise_n, imu, imu_rest)
-
-
-def attitude_error(q: F64, q_true: F64, gu: F64) -> tuple[F64, F64]:
-    """(tilt, |yaw|) of R_true R_est^T, deg."""
-    e = quat_ops.to_rotvec(quat_ops.multiply(q_true, quat_ops.conjugate(q)))
-    yaw = e @ gu
-    tilt = np.linalg.norm(e - np.outer(yaw, gu), axis=1)
-    return np.degrees(tilt), np.degrees(np.abs(yaw))
 
 
 # imufusion works in its own IMU frame (NWU: z up at rest); ours has gravity along +x0.
@@ -185,7 +186,6 @@ def run_case(name: str, case: Case, seconds: float) -> tuple[list[str], list[str
     """(attitude rows, body-frame rows) of the markdown tables."""
     model = load_model("paper-sim")
     m = case.motion
-    gu = model.g / np.linalg.norm(model.g)
     sf_true = quat_ops.rotate_inverse(m.quat, m.acc - model.g)
     eb_true = quat_ops.rotate_inverse(m.quat, m.eps)
     rows: list[str] = []
@@ -203,16 +203,19 @@ def run_case(name: str, case: Case, seconds: float) -> tuple[list[str], list[str
         r = decoder.decode(model, case.forces, RATE, attitude=att, imu=imu_in,
                            attitude_config=cfg)
         dt = time.perf_counter() - t0
-        tilt, yaw = attitude_error(r.quat, m.quat, gu)
+        tilt, yaw = np.degrees(attitude_error(r.quat, m.quat, model.g))
         for a, b in windows(seconds):
             sl = slice(round(a * RATE), round(b * RATE))
             da = [decoder.error_percent(r.acc[sl, i:i + 1], m.acc[sl, i:i + 1]) for i in range(3)]
             tw, yw = tilt[sl], yaw[sl]
-            sig = "-" if att != "fused" else f"{np.degrees(rms(r.attitude_sigma[sl, 0])):.3g}"
+            sig = sigy = "-"
+            if att == "fused":
+                sig = f"{np.degrees(rms(r.attitude_sigma[sl, 0])):.3g}"
+                sigy = f"{np.degrees(rms(r.attitude_sigma[sl, 1])):.3g}"
             rows.append(
                 f"| {name} | {label} | {a:g}-{b:g} s | {da[0]:.3g} | {da[1]:.3g} | {da[2]:.3g} | "
                 f"{rms(tw):.3g} / {tw.max():.3g} | {sig} | {rms(yw):.3g} / {yw.max():.3g} | "
-                f"{dt:.1f} s |")
+                f"{sigy} | {dt:.1f} s |")
             if label == "integrate":  # body-frame outputs do not depend on the attitude
                 sf = decoder.error_percent(r.specific_force[sl], sf_true[sl])
                 eb = decoder.error_percent(r.eps_body[sl], eb_true[sl])
@@ -229,14 +232,14 @@ def run_case(name: str, case: Case, seconds: float) -> tuple[list[str], list[str
             ft = fusion_tilt(case, kind, use_mag)
             if ft is None:
                 rows.append(f"| {name} | imufusion | - | (not installed: pip install -e "
-                            "'.[bench]') | | | | | | |")
+                            "'.[bench]') | | | | | | | |")
                 return rows, body
             for a, b in windows(seconds):
                 sl = slice(round(a * IMU_RATE), round(b * IMU_RATE))
                 tw = ft[sl]
                 what = "gyro, acc, mag" if use_mag else "gyro, acc"
                 rows.append(f"| {name} | imufusion AHRS, {kind} IMU ({what}) "
-                            f"| {a:g}-{b:g} s | | | | {rms(tw):.3g} / {tw.max():.3g} | | | |")
+                            f"| {a:g}-{b:g} s | | | | {rms(tw):.3g} / {tw.max():.3g} | | | | |")
     return rows, body
 
 
@@ -269,7 +272,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=600.0)
     ap.add_argument("--noise", type=float, default=0.0002, help="amplifier noise, V RMS")
     ap.add_argument("--scenarios", default="paper-table1,wave-buoy,vehicle")
-    ap.add_argument("--imu", default="table3,wt901",
+    ap.add_argument("--imu", default="table3,table3-dph,wt901",
                     help="simulated IMU error models (imu.sim.ImuErrorModel.preset)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=5, help="throughput repeats (median)")
@@ -285,12 +288,12 @@ def main() -> int:
     print(f"{args.seconds:g} s at 1 kHz per scenario, amplifier noise {args.noise * 1e3:g} mV RMS "
           f"({args.noise / ChargeAmpParams().v_per_n * 1e3:.2g} mN per branch), IMU at 200 Hz "
           f"({', '.join(imu_models)} errors + magnetometer); tilt/yaw in deg (RMS / max), "
-          "sigma: the filter's own tilt 1-sigma (RMS over the window); da per ground axis "
+          "sigma: the filter's own tilt / yaw 1-sigma (RMS over the window); da per ground axis "
           "in % (eq. 39 on the window)")
     print()
     print("| scenario | attitude | window | da x0 | da y0 | da z0 | tilt | tilt sigma | yaw | "
-          "decode |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+          "yaw sigma | decode |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     first_forces = None
     body_rows: list[str] = []
     for name in args.scenarios.split(","):

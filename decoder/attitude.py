@@ -36,7 +36,7 @@ DEG = math.pi / 180.0
 
 ATTITUDES = ("integrate", "fused")
 DEFAULT_ATTITUDE = "fused"
-STATE_VERSION = 1
+STATE_VERSION = 2
 
 
 @dataclass
@@ -99,7 +99,14 @@ class AttitudeConfig:
     # imu.sim's assumed magnetometer: 0.3 uT on 50 uT = 0.006 (table3), 0.6 uT = 0.012
     # (wt901); a little margin for what a simulation leaves out
     mag_noise_rad: float = 0.008
-    mag_learn_samples: int = 50  # samples averaged for the reference direction at the start
+    # the reference direction is the mean of the first samples (in the ground frame): at
+    # least mag_learn_samples, and on while that mean's noise is above the attitude's
+    # sigma (yaw, and tilt times tan(inclination)), up to mag_learn_max_samples. Off by
+    # default (max = min): it helps on clean forces (paper case, noise-free, Table-3 IMU:
+    # da 0.08 -> 0.03 %) but the sigmas of the first second are optimistic under the
+    # start transient (wave buoy, WT901, 0.2 mV: yaw 0.23 -> 0.37 deg; docs/decoder.md)
+    mag_learn_samples: int = 50
+    mag_learn_max_samples: int = 50
     # decoded angular acceleration
     alpha_bias_rad_s2: float = 1e-6  # initial uncertainty of an alpha_b offset (tare first)
     alpha_bias_walk: float = 1e-5  # its random walk, rad/s^2 per sqrt(s)
@@ -186,6 +193,7 @@ class AttitudeConfig:
         c[fk.C_BA_WALK] = self.alpha_bias_walk**2
         c[fk.C_MAG_VAR] = self.mag_noise_rad**2
         c[fk.C_MAG_LEARN] = max(self.mag_learn_samples, 1)
+        c[fk.C_MAG_LEARN_MAX] = max(self.mag_learn_max_samples, self.mag_learn_samples, 1)
         c[fk.C_SF2_FLOOR] = self.force_noise_floor_n**2
         c[fk.C_NOISE_TIME] = max(self.noise_time_s, 1e-9)
         c[fk.C_ADAPT_TIME] = self.adapt_time_s
@@ -300,6 +308,7 @@ class FusedIntegrator(Magnus4Integrator):
         self.s[fk.S_SIG] = tilt * math.sqrt(2.0)
         self.s[fk.S_SIG + 1] = yaw
         self.s[fk.S_YAW0] = yaw**2
+        self.s[fk.S_MREFV] = -1.0
         self.acc = np.zeros(fk.N_ACC)
         self.offset = 0  # global index of this stream's sample 0 (restored streams)
         self.counters = {k: 0 for k in COUNTERS}

@@ -68,7 +68,8 @@ S_OSC_KEY = 69  # (7) tau (3), sigma_u^2 (3), T of the cached motion F and Q
 S_OSC_F = 76  # (48) cached F per axis (4 x 4: w, z, y, u)
 S_OSC_Q = 124  # (48) cached Q per axis
 S_W = 172  # (3) integral of z (motion_order 4)
-N_STATE = 175
+S_MREFV = 175  # yaw variance of the learned magnetic reference (-1: not learned yet)
+N_STATE = 176
 
 # Accumulators since the last update `acc`.
 A_INT = 0  # (9) integral of R dt
@@ -119,7 +120,8 @@ C_PC_WALK = 26  # m^2/s: random walk of the mean path
 C_NO_YAW = 27  # 1: velocity/position conditions leave yaw alone
 C_TAU_FROM_Y = 28  # 1: motion time from displacement/velocity, 0: velocity/acceleration
 C_ORDER = 29  # 3 or 4: order of the motion model
-N_CFG = 30
+C_MAG_LEARN_MAX = 30  # most samples averaged for the magnetic reference
+N_CFG = 31
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -172,7 +174,11 @@ def _sigmas(p, gu, s, q_rate):  # type: ignore[no-untyped-def]  # pragma: no cov
     s[S_SIG] = math.sqrt(max(tr - yaw, 0.0))
     t = s[S_YT]
     free = s[S_YAW0] + q_rate * t * t * t / 3.0
-    s[S_SIG + 1] = math.sqrt(max(yaw, free, 0.0))
+    # The magnetic reference is learnt once, from the first samples: its error is a
+    # constant offset of every later yaw measurement, which P does not hold (no state
+    # for it); the yaw error settles at that offset, so it is a floor of the sigma.
+    ref = s[S_MREFV] if s[S_MREFV] > 0.0 else 0.0
+    s[S_SIG + 1] = math.sqrt(max(yaw, free, 0.0) + ref)
 
 
 @_jit
@@ -748,7 +754,7 @@ def _sample(j, q, w, xcol, x, s, acc, g, gu, h, rate, m6, cfg, imu_t, imu_gyro, 
                 gx_ = r[0] * mx + r[1] * my + r[2] * mz
                 gy_ = r[3] * mx + r[4] * my + r[5] * mz
                 gz_ = r[6] * mx + r[7] * my + r[8] * mz
-                if s[S_MN] < cfg[C_MAG_LEARN]:
+                if s[S_MREFV] < 0.0:  # learning the reference direction
                     s[S_MSUM] += gx_
                     s[S_MSUM + 1] += gy_
                     s[S_MSUM + 2] += gz_
@@ -757,6 +763,19 @@ def _sample(j, q, w, xcol, x, s, acc, g, gu, h, rate, m6, cfg, imu_t, imu_gyro, 
                         nr = math.sqrt(s[S_MSUM] ** 2 + s[S_MSUM + 1] ** 2 + s[S_MSUM + 2] ** 2)
                         for i in range(3):
                             s[S_MREF + i] = s[S_MSUM + i] / nr
+                        # Averaging on pays while the mean's own noise is above the
+                        # uncertainty of the attitude it is rotated with (last update):
+                        # its yaw, and its tilt about the horizontal field times
+                        # tan(inclination) (the vertical field leaks into the horizontal
+                        # direction). The error of the mean then stays in every later yaw
+                        # measurement (the yaw sigma's floor, S_MREFV).
+                        d_r = s[S_MREF] * gu[0] + s[S_MREF + 1] * gu[1] + s[S_MREF + 2] * gu[2]
+                        hr2 = max(1.0 - d_r * d_r, 1e-4)
+                        var_ref = cfg[C_MAG_VAR] / (hr2 * s[S_MN])
+                        ysig2 = (s[S_SIG + 1] * s[S_SIG + 1]
+                                 + 0.5 * d_r * d_r / hr2 * s[S_SIG] * s[S_SIG])
+                        if s[S_MN] >= cfg[C_MAG_LEARN_MAX] or var_ref <= ysig2:
+                            s[S_MREFV] = var_ref + ysig2
                     used = True
                 else:
                     # horizontal parts (perpendicular to gravity) of reference and measurement

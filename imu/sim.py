@@ -38,6 +38,12 @@ F64 = npt.NDArray[np.float64]
 DEG = math.pi / 180.0
 
 
+INSTABILITY_MODELS = ("random-walk", "gauss-markov")
+# Allan deviation maximum of a first-order Gauss-Markov process / its std (reached at an
+# averaging time of 1.89 correlation times): a bias instability B is met by std B / 0.618
+GM_ALLAN_PEAK = 0.6175
+
+
 class MotionLike(Protocol):
     """What `decoder.simulate.MotionStream.next` returns (only these fields are used)."""
 
@@ -63,6 +69,13 @@ class ImuErrorModel:
     gyro_zero_error_dps: float = 0.5  # Table 3: zero error < 0.5 deg/s (turn-on bias bound)
     gyro_instability_dps: float = 6.0  # Table 3: zero instability 6 deg/s ...
     gyro_instability_horizon_s: float = 3600.0  # ... read as the random-walk std after 1 h
+    # "random-walk": the std reaches gyro_instability_dps after the horizon (unbounded);
+    # "gauss-markov": gyro_instability_dps is a bias instability (the Allan deviation
+    # floor), modelled as a first-order Gauss-Markov bias (bounded) of std
+    # gyro_instability_dps / GM_ALLAN_PEAK and correlation time gyro_instability_corr_s,
+    # whose Allan deviation peaks at that floor (docs/imu.md)
+    gyro_instability_model: str = "random-walk"
+    gyro_instability_corr_s: float = 100.0
     gyro_resolution_dps: float = 0.01  # Table 3
     acc_resolution_g: float = 0.001  # Table 3
     acc_bias_g: float = 0.007  # Table 3: bias stability < 0.007 g (bias bound)
@@ -76,6 +89,34 @@ class ImuErrorModel:
                                                 50.0 * math.cos(math.radians(60.0)), 0.0)
     mag_noise_ut: float = 0.3  # assumed white noise per axis
     mag_resolution_ut: float = 0.0  # quantisation of the magnetometer (0: none)
+
+    def __post_init__(self) -> None:
+        if self.gyro_instability_model not in INSTABILITY_MODELS:
+            raise ValueError(f"gyro_instability_model must be one of "
+                             f"{', '.join(INSTABILITY_MODELS)}, got "
+                             f"{self.gyro_instability_model!r}")
+        if not (self.gyro_instability_corr_s > 0 and math.isfinite(self.gyro_instability_corr_s)):
+            raise ValueError(f"gyro_instability_corr_s must be a finite number > 0, got "
+                             f"{self.gyro_instability_corr_s!r}")
+
+    def gyro_bias_walk_dps(self) -> float:
+        """The rate random walk (deg/s per sqrt(s)) of the in-run bias: the model's own for
+        "random-walk", sqrt(2 / corr) std for "gauss-markov" (its short-term growth, what
+        a Kalman filter's random-walk bias state should be told)."""
+        if self.gyro_instability_model == "gauss-markov":
+            sd = self.gyro_instability_dps / GM_ALLAN_PEAK
+            return sd * math.sqrt(2.0 / self.gyro_instability_corr_s)
+        return self.gyro_instability_dps / math.sqrt(self.gyro_instability_horizon_s)
+
+    @classmethod
+    def table3_dph(cls, gravity: tuple[float, float, float] = (G0, 0.0, 0.0)
+                   ) -> ImuErrorModel:
+        """Table 3 with its zero instability read as 6 deg/h (not deg/s), a bias
+        instability: a first-order Gauss-Markov bias whose Allan deviation floor is 6
+        deg/h (std 2.7e-3 deg/s), correlation time 100 s (assumed; Table 3 gives none).
+        Why this reading is offered beside `table3`: docs/imu.md."""
+        return cls(gravity=gravity, gyro_instability_dps=6.0 / 3600.0,
+                   gyro_instability_model="gauss-markov", gyro_instability_corr_s=100.0)
 
     @classmethod
     def table3(cls, gravity: tuple[float, float, float] = (G0, 0.0, 0.0)) -> ImuErrorModel:
@@ -110,8 +151,10 @@ class ImuErrorModel:
     @classmethod
     def preset(cls, name: str,
                gravity: tuple[float, float, float] = (G0, 0.0, 0.0)) -> ImuErrorModel:
-        """"table3" (the paper's IMU, the default), "wt901" or "ideal"."""
-        makers = {"table3": cls.table3, "wt901": cls.wt901, "ideal": cls.ideal}
+        """"table3" (the paper's IMU, the default), "table3-dph" (the same, its zero
+        instability read as 6 deg/h), "wt901" or "ideal"."""
+        makers = {"table3": cls.table3, "table3-dph": cls.table3_dph, "wt901": cls.wt901,
+                  "ideal": cls.ideal}
         if name not in makers:
             raise KeyError(f"unknown IMU error preset {name!r} (known: {', '.join(makers)})")
         return makers[name](gravity)
@@ -189,9 +232,20 @@ class ImuSimulator:
         m = self.model
         if m.gyro_instability_dps <= 0 or n == 0:
             return np.tile(self.gyro_walk_dps, (n, 1))
-        k = m.gyro_instability_dps / math.sqrt(m.gyro_instability_horizon_s)
-        steps = self._rng.normal(0.0, k / math.sqrt(self.rate_hz), (n, 3))
-        walk = self.gyro_walk_dps + np.cumsum(steps, axis=0)
+        if m.gyro_instability_model == "gauss-markov":
+            # b[k+1] = phi b[k] + w[k], stationary std sd (started at 0: the turn-on bias
+            # is the zero error); a linear recursion, as scipy's lfilter per axis
+            from scipy.signal import lfilter
+
+            sd = m.gyro_instability_dps / GM_ALLAN_PEAK
+            phi = math.exp(-1.0 / (self.rate_hz * m.gyro_instability_corr_s))
+            w = self._rng.normal(0.0, sd * math.sqrt(1.0 - phi * phi), (n, 3))
+            walk = np.asarray(lfilter([1.0], [1.0, -phi], w, axis=0,
+                                      zi=phi * self.gyro_walk_dps[None, :])[0])
+        else:
+            k = m.gyro_instability_dps / math.sqrt(m.gyro_instability_horizon_s)
+            steps = self._rng.normal(0.0, k / math.sqrt(self.rate_hz), (n, 3))
+            walk = self.gyro_walk_dps + np.cumsum(steps, axis=0)
         self.gyro_walk_dps = walk[-1].copy()
         return walk
 
@@ -316,7 +370,7 @@ SIM_OPTIONS: dict[str, Option] = {
     "realtime": Option(bool, True, "pace output to the wall clock"),
     "duration": Option(float, 0.0, "stop (EOFError) after this many seconds; 0 = never"),
     "ideal": Option(bool, False, "no IMU errors (true signals)"),
-    "model": Option(str, "table3", "error model: table3 (the paper's IMU) or wt901"),
+    "model": Option(str, "table3", "error model: table3 (the paper's IMU), table3-dph or wt901"),
     "rest_s": Option(float, 0.0, "seconds at rest before the scenario starts"),
     "block": Option(int, 0, "samples per block; 0 = rate/50"),
     "gravity": Option(str, "", "gravity vector GX,GY,GZ in m/s^2, ground frame; "
