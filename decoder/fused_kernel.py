@@ -34,6 +34,8 @@ from decoder.kernel import magnus4_block
 TH, OM, BA, BG, DV, VC, VU, VY, DP, PC, VZ, VW = 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33
 N_ERR = 36
 
+YAW_SIGMA_MAX = math.pi / math.sqrt(3.0)  # rad: the std of a yaw uniform on the circle
+
 # Nominal / bookkeeping state `s` (float64 vector).
 S_V = 0  # (3) integrated ground velocity v_est
 S_C = 3  # (3) mean velocity estimate
@@ -178,7 +180,9 @@ def _sigmas(p, gu, s, q_rate):  # type: ignore[no-untyped-def]  # pragma: no cov
     # constant offset of every later yaw measurement, which P does not hold (no state
     # for it); the yaw error settles at that offset, so it is a floor of the sigma.
     ref = s[S_MREFV] if s[S_MREFV] > 0.0 else 0.0
-    s[S_SIG + 1] = math.sqrt(max(yaw, free, 0.0) + ref)
+    # at most that of a yaw uniform over the circle (pi / sqrt(3)): a sigma beyond says
+    # nothing more, and the free drift's t^3 would otherwise reach thousands of degrees
+    s[S_SIG + 1] = min(math.sqrt(max(yaw, free, 0.0) + ref), YAW_SIGMA_MAX)
 
 
 @_jit

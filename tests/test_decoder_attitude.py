@@ -120,6 +120,30 @@ def test_yaw_sigma_grows_without_imu_and_is_bounded_with_magnetometer() -> None:
     assert np.degrees(yaw[50_000:]).max() < 3.0
 
 
+@pytest.mark.parametrize("imu_kind", ["none", "table3", "wt901"])
+def test_attitude_sigma_is_consistent_with_the_actual_error(imu_kind: str) -> None:
+    # The reported 1-sigma must say how far off the attitude is: RMS error / RMS sigma
+    # within a factor of 2.5 either way, tilt and yaw, over 5-60 s of the noisy paper case
+    # (the main job's motion; its gyro saturates the Table-3 IMU, so yaw rests on the
+    # magnetometer there). The yaw sigma used to be 6x too small with the magnetometer:
+    # its yaw measurement ignored that a tilt error moves the horizontal field too.
+    m, f = NOISY60
+    imu = cfg = None
+    if imu_kind != "none":
+        sub = Motion(*(getattr(m, k)[::5] for k in ("t", "acc", "eps", "quat", "body_rate")))
+        out = ImuSimulator(200.0, ImuErrorModel.preset(imu_kind), seed=1).apply(sub)
+        imu = ImuInput(out.t, out.gyro, out.acc, out.mag)
+        cfg = AttitudeConfig.wt901() if imu_kind == "wt901" else AttitudeConfig()
+    r = decoder.decode(MODEL, f, RATE, imu=imu, attitude_config=cfg)
+    err = _errors(r.quat, m.quat)
+    win = slice(5_000, None)
+    for k, name in enumerate(("tilt", "yaw")):
+        e_rms = math.sqrt(float(np.mean(err[k][win] ** 2)))
+        s_rms = math.sqrt(float(np.mean(r.attitude_sigma[win, k] ** 2)))
+        assert s_rms / 2.5 < e_rms < 2.5 * s_rms, (name, math.degrees(e_rms),
+                                                   math.degrees(s_rms))
+
+
 SPLIT = _case("vehicle", 20.0)
 
 
