@@ -153,8 +153,8 @@ class ImuErrorModel:
                gravity: tuple[float, float, float] = (G0, 0.0, 0.0)) -> ImuErrorModel:
         """"table3" (the paper's IMU, the default), "table3-dph" (the same, its zero
         instability read as 6 deg/h), "wt901" or "ideal"."""
-        makers = {"table3": cls.table3, "table3-dph": cls.table3_dph, "wt901": cls.wt901,
-                  "ideal": cls.ideal}
+        makers = {"table3": cls.table3, "wt901": cls.wt901, "ideal": cls.ideal,
+                  "table3-dph": cls.table3_dph}
         if name not in makers:
             raise KeyError(f"unknown IMU error preset {name!r} (known: {', '.join(makers)})")
         return makers[name](gravity)

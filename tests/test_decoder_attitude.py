@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -404,3 +405,34 @@ def test_fused_with_wt901_config_is_split_invariant() -> None:
         assert np.abs(a - b).max() <= 1e-9 * max(1.0, float(np.abs(b).max())), name
     snap = json.loads(json.dumps(dec.attitude_state()))  # JSON-clean with this config
     assert snap["config"]["motion_time_from_displacement"] is True
+
+
+def _allan(x: np.ndarray, n: int) -> float:
+    k = len(x) // n
+    means = x[:k * n].reshape(k, n, -1).mean(axis=1)
+    return math.sqrt(0.5 * float(np.mean(np.diff(means, axis=0) ** 2)))
+
+
+def test_table3_dph_bias_is_a_bounded_gauss_markov_with_its_allan_floor() -> None:
+    from imu.sim import GM_ALLAN_PEAK, SimImuSource
+
+    model = ImuErrorModel.table3_dph()
+    assert model.gyro_instability_model == "gauss-markov"
+    rate = 10.0  # the bias process alone (the simulator's 20 Hz low-pass needs > 40 Hz)
+    sim = ImuSimulator(rate, replace(model, bandwidth_hz=math.inf), seed=5)
+    b = np.concatenate([sim._bias_walk(50_000) for _ in range(4)])  # 20,000 s, deg/s
+    # its Allan deviation peaks at the table's 6 deg/h, at 1.89 correlation times
+    peak = _allan(b, round(1.89 * model.gyro_instability_corr_s * rate)) * 3600.0
+    assert 5.0 < peak < 7.0, peak
+    # bounded: the std stays at B / 0.618 (a random walk would grow without end)
+    sd = float(b[len(b) // 2:].std()) * 3600.0
+    assert 0.75 * 6.0 / GM_ALLAN_PEAK < sd < 1.25 * 6.0 / GM_ALLAN_PEAK, sd
+    # the filter's random-walk equivalent: std * sqrt(2 / corr)
+    assert math.isclose(model.gyro_bias_walk_dps(),
+                        6.0 / 3600.0 / GM_ALLAN_PEAK * math.sqrt(2.0 / 100.0))
+    assert math.isclose(ImuErrorModel.table3().gyro_bias_walk_dps(), 0.1)
+    # the sim URL knows the preset; a bad process name is refused
+    src = SimImuSource("sim://imu-rest?model=table3-dph&realtime=false&rate=100")
+    assert src.model == ImuErrorModel.table3_dph()
+    with pytest.raises(ValueError, match="gyro_instability_model"):
+        ImuErrorModel(gyro_instability_model="flicker")
