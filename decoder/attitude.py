@@ -109,7 +109,7 @@ class AttitudeConfig:
     mag_learn_max_samples: int = 50
     # decoded angular acceleration
     alpha_bias_rad_s2: float = 1e-6  # initial uncertainty of an alpha_b offset (tare first)
-    alpha_bias_walk: float = 1e-5  # its random walk, rad/s^2 per sqrt(s)
+    alpha_bias_walk: float = 1e-6  # its random walk, rad/s^2 per sqrt(s) (docs/decoder.md)
     force_noise_floor_n: float = 1e-9  # floor of the measured force noise, N RMS
     noise_time_s: float = 1.0  # smoothing of the force-noise estimate
     # the motion: ground velocity = mean (random walk) + the velocity of a bounded

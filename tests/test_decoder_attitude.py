@@ -145,6 +145,21 @@ def test_attitude_sigma_is_consistent_with_the_actual_error(imu_kind: str) -> No
                                                    math.degrees(s_rms))
 
 
+def test_fused_does_not_drift_on_noise_free_forces_over_40_s() -> None:
+    # On clean forces the integration is exact and the filter must leave it so: its
+    # gravity condition (a motion model, never exact) may move the tilt only as far as
+    # the process noise allows, and the alpha-bias walk was that allowance (at 1e-5
+    # rad/s^2/sqrt(s) the vehicle's da grew to 0.06 % in 40 s). With the Table-3 IMU
+    # the magnetometer's own noise (its learnt reference) sets the floor, below 0.1 %.
+    for name, bound in (("paper-table1", 0.005), ("vehicle", 0.03)):
+        m, f = _case(name, 40.0, noise=0.0)
+        r = decoder.decode(MODEL, f, RATE)
+        assert error_percent(r.acc, m.acc) <= bound, name
+        if name == "paper-table1":
+            withimu = decoder.decode(MODEL, f, RATE, imu=_imu(m))
+            assert error_percent(withimu.acc, m.acc) <= 0.1
+
+
 SPLIT = _case("vehicle", 20.0)
 
 
