@@ -755,6 +755,16 @@ def _sample(j, q, w, xcol, x, s, acc, g, gu, h, rate, m6, cfg, imu_t, imu_gyro, 
             nn = math.sqrt(mx * mx + my * my + mz * mz)
             if nn > 0.0:
                 mx, my, mz = mx / nn, my / nn, mz / nn
+                # The field was measured at ti, up to one force sample before t_j, whose
+                # orientation r is: R(ti) = R(t_j) exp([w dtb x]), dtb = ti - t_j <= 0,
+                # w the body rate. At the paper motion's 16 rad/s one sample is 0.9 deg,
+                # which the daemon's IMU times (a few us off the force grid) used to
+                # turn into yaw error.
+                dtb = ti - t_j
+                cx = w[1] * mz - w[2] * my
+                cy = w[2] * mx - w[0] * mz
+                cz = w[0] * my - w[1] * mx
+                mx, my, mz = mx + dtb * cx, my + dtb * cy, mz + dtb * cz
                 gx_ = r[0] * mx + r[1] * my + r[2] * mz
                 gy_ = r[3] * mx + r[4] * my + r[5] * mz
                 gz_ = r[6] * mx + r[7] * my + r[8] * mz

@@ -160,6 +160,30 @@ def test_fused_does_not_drift_on_noise_free_forces_over_40_s() -> None:
             assert error_percent(withimu.acc, m.acc) <= 0.1
 
 
+def test_magnetometer_between_force_samples_is_used_at_its_own_time() -> None:
+    # The daemon's IMU times fall between force samples (clock offset, jitter): an IMU
+    # sample is filtered at the next force sample, up to 1 ms later, when the paper
+    # motion has turned by up to 0.9 deg. The field is rotated back to its own time;
+    # without that, 0.4 ms off the grid gave yaw 0.88 deg RMS against 0.35 on the grid
+    # (sigma 0.47), the main job's overconfident yaw.
+    secs = 15.0
+    m5 = simulate(SCENARIOS["paper-table1"], 5 * RATE, secs)
+    m = Motion(*(getattr(m5, k)[::5] for k in ("t", "acc", "eps", "quat", "body_rate")))
+    f = forward_forces(MODEL, m.acc, m.eps, m.quat)
+    f = f + np.random.default_rng(1).normal(0.0, NOISE_N, f.shape)
+    yaw_rms = []
+    for shift in (0, 2):  # IMU samples at k / 200 s, and 0.4 ms later
+        sub = Motion(*(getattr(m5, k)[shift::25] for k in ("t", "acc", "eps", "quat",
+                                                             "body_rate")))
+        out = ImuSimulator(200.0, ImuErrorModel(), seed=1).apply(sub)
+        r = decoder.decode(MODEL, f, RATE, imu=ImuInput(out.t, out.gyro, out.acc, out.mag))
+        _, yaw = _errors(r.quat, m.quat)
+        yaw_rms.append(math.sqrt(float(np.mean(yaw[5_000:] ** 2))))
+        sig = math.sqrt(float(np.mean(r.attitude_sigma[5_000:, 1] ** 2)))
+        assert yaw_rms[-1] < 1.5 * sig
+    assert yaw_rms[1] < 1.2 * yaw_rms[0]
+
+
 SPLIT = _case("vehicle", 20.0)
 
 
