@@ -36,7 +36,7 @@ DEG = math.pi / 180.0
 
 ATTITUDES = ("integrate", "fused")
 DEFAULT_ATTITUDE = "fused"
-STATE_VERSION = 1
+STATE_VERSION = 2
 
 
 @dataclass
@@ -94,11 +94,22 @@ class AttitudeConfig:
     gyro_bias_dps: float = 1.0  # initial bias uncertainty (Table 3: zero error < 0.5)
     gyro_bias_walk_dps: float = 0.1  # bias random walk, deg/s per sqrt(s) (6 deg/s in 1 h)
     gyro_settle_samples: int = 20  # IMU samples after a start or gap before the gyro is used
-    mag_noise_rad: float = 0.02  # direction noise per sample, rad
-    mag_learn_samples: int = 50  # samples averaged for the reference direction at the start
+    # noise of the field direction per sample and axis (noise / |field|, rad); the yaw
+    # noise is this / the horizontal fraction of the field (0.5 at 60 deg inclination).
+    # imu.sim's assumed magnetometer: 0.3 uT on 50 uT = 0.006 (table3), 0.6 uT = 0.012
+    # (wt901); a little margin for what a simulation leaves out
+    mag_noise_rad: float = 0.008
+    # the reference direction is the mean of the first samples (in the ground frame): at
+    # least mag_learn_samples, and on while that mean's noise is above the attitude's
+    # sigma (yaw, and tilt times tan(inclination)), up to mag_learn_max_samples. Off by
+    # default (max = min): it helps on clean forces (paper case, noise-free, Table-3 IMU:
+    # da 0.08 -> 0.03 %) but the sigmas of the first second are optimistic under the
+    # start transient (wave buoy, WT901, 0.2 mV: yaw 0.23 -> 0.37 deg; docs/decoder.md)
+    mag_learn_samples: int = 50
+    mag_learn_max_samples: int = 50
     # decoded angular acceleration
     alpha_bias_rad_s2: float = 1e-6  # initial uncertainty of an alpha_b offset (tare first)
-    alpha_bias_walk: float = 1e-5  # its random walk, rad/s^2 per sqrt(s)
+    alpha_bias_walk: float = 1e-6  # its random walk, rad/s^2 per sqrt(s) (docs/decoder.md)
     force_noise_floor_n: float = 1e-9  # floor of the measured force noise, N RMS
     noise_time_s: float = 1.0  # smoothing of the force-noise estimate
     # the motion: ground velocity = mean (random walk) + the velocity of a bounded
@@ -147,7 +158,8 @@ class AttitudeConfig:
         Table-3 gyro the second is worse, docs/decoder.md)."""
         base = dict(gyro_range_dps=2000.0, gyro_noise_dps=0.1, gyro_bias_dps=5.0,
                     gyro_bias_walk_dps=3e-4, imu_bandwidth_hz=20.0, imu_filter_order=2,
-                    gyro_rel_error=0.002, motion_time_from_displacement=True)
+                    gyro_rel_error=0.002, motion_time_from_displacement=True,
+                    mag_noise_rad=0.014)
         base.update(changes)
         return cls(**base)  # type: ignore[arg-type]
 
@@ -181,6 +193,7 @@ class AttitudeConfig:
         c[fk.C_BA_WALK] = self.alpha_bias_walk**2
         c[fk.C_MAG_VAR] = self.mag_noise_rad**2
         c[fk.C_MAG_LEARN] = max(self.mag_learn_samples, 1)
+        c[fk.C_MAG_LEARN_MAX] = max(self.mag_learn_max_samples, self.mag_learn_samples, 1)
         c[fk.C_SF2_FLOOR] = self.force_noise_floor_n**2
         c[fk.C_NOISE_TIME] = max(self.noise_time_s, 1e-9)
         c[fk.C_ADAPT_TIME] = self.adapt_time_s
@@ -295,6 +308,7 @@ class FusedIntegrator(Magnus4Integrator):
         self.s[fk.S_SIG] = tilt * math.sqrt(2.0)
         self.s[fk.S_SIG + 1] = yaw
         self.s[fk.S_YAW0] = yaw**2
+        self.s[fk.S_MREFV] = -1.0
         self.acc = np.zeros(fk.N_ACC)
         self.offset = 0  # global index of this stream's sample 0 (restored streams)
         self.counters = {k: 0 for k in COUNTERS}

@@ -34,6 +34,8 @@ from decoder.kernel import magnus4_block
 TH, OM, BA, BG, DV, VC, VU, VY, DP, PC, VZ, VW = 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33
 N_ERR = 36
 
+YAW_SIGMA_MAX = math.pi / math.sqrt(3.0)  # rad: the std of a yaw uniform on the circle
+
 # Nominal / bookkeeping state `s` (float64 vector).
 S_V = 0  # (3) integrated ground velocity v_est
 S_C = 3  # (3) mean velocity estimate
@@ -68,7 +70,8 @@ S_OSC_KEY = 69  # (7) tau (3), sigma_u^2 (3), T of the cached motion F and Q
 S_OSC_F = 76  # (48) cached F per axis (4 x 4: w, z, y, u)
 S_OSC_Q = 124  # (48) cached Q per axis
 S_W = 172  # (3) integral of z (motion_order 4)
-N_STATE = 175
+S_MREFV = 175  # yaw variance of the learned magnetic reference (-1: not learned yet)
+N_STATE = 176
 
 # Accumulators since the last update `acc`.
 A_INT = 0  # (9) integral of R dt
@@ -119,7 +122,8 @@ C_PC_WALK = 26  # m^2/s: random walk of the mean path
 C_NO_YAW = 27  # 1: velocity/position conditions leave yaw alone
 C_TAU_FROM_Y = 28  # 1: motion time from displacement/velocity, 0: velocity/acceleration
 C_ORDER = 29  # 3 or 4: order of the motion model
-N_CFG = 30
+C_MAG_LEARN_MAX = 30  # most samples averaged for the magnetic reference
+N_CFG = 31
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -172,7 +176,13 @@ def _sigmas(p, gu, s, q_rate):  # type: ignore[no-untyped-def]  # pragma: no cov
     s[S_SIG] = math.sqrt(max(tr - yaw, 0.0))
     t = s[S_YT]
     free = s[S_YAW0] + q_rate * t * t * t / 3.0
-    s[S_SIG + 1] = math.sqrt(max(yaw, free, 0.0))
+    # The magnetic reference is learnt once, from the first samples: its error is a
+    # constant offset of every later yaw measurement, which P does not hold (no state
+    # for it); the yaw error settles at that offset, so it is a floor of the sigma.
+    ref = s[S_MREFV] if s[S_MREFV] > 0.0 else 0.0
+    # at most that of a yaw uniform over the circle (pi / sqrt(3)): a sigma beyond says
+    # nothing more, and the free drift's t^3 would otherwise reach thousands of degrees
+    s[S_SIG + 1] = min(math.sqrt(max(yaw, free, 0.0) + ref), YAW_SIGMA_MAX)
 
 
 @_jit
@@ -524,9 +534,22 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
             mask[OM + i] = 1.0
             mask[BA + i] = 1.0
             mask[BG + i] = 1.0
+        # The measured angle is that of the horizontal field, which a tilt error moves
+        # too: with h_r the horizontal and d_r the vertical part of the reference
+        # direction, angle = (-gu + d_r / |h_r|^2 h_r) . dtheta (tan(inclination) per rad
+        # of tilt about h_r: 1.7 at 60 deg). Leaving that term out made the yaw sigma
+        # overconfident by the tilt error times 1.7. The direction noise (per axis, of
+        # the unit vector) becomes angle noise / |h_r|.
+        d_r = s[S_MREF] * gu[0] + s[S_MREF + 1] * gu[1] + s[S_MREF + 2] * gu[2]
+        hr2 = 0.0
+        for i in range(3):
+            hr2 += (s[S_MREF + i] - d_r * gu[i]) ** 2
+        hr2 = max(hr2, 1e-4)
         idx[0], idx[1], idx[2] = TH, TH + 1, TH + 2
-        val[0], val[1], val[2] = -gu[0], -gu[1], -gu[2]
-        _yaw_update(p, dx, idx, val, acc[A_MZ] / nm, cfg[C_MAG_VAR] / nm, mask, gu, bv)
+        for i in range(3):
+            val[i] = -gu[i] + d_r / hr2 * (s[S_MREF + i] - d_r * gu[i])
+        _yaw_update(p, dx, idx, val, acc[A_MZ] / nm, cfg[C_MAG_VAR] / (hr2 * nm), mask,
+                    gu, bv)
     # -- injection
     th = np.empty(3)
     for i in range(3):
@@ -732,10 +755,20 @@ def _sample(j, q, w, xcol, x, s, acc, g, gu, h, rate, m6, cfg, imu_t, imu_gyro, 
             nn = math.sqrt(mx * mx + my * my + mz * mz)
             if nn > 0.0:
                 mx, my, mz = mx / nn, my / nn, mz / nn
+                # The field was measured at ti, up to one force sample before t_j, whose
+                # orientation r is: R(ti) = R(t_j) exp([w dtb x]), dtb = ti - t_j <= 0,
+                # w the body rate. At the paper motion's 16 rad/s one sample is 0.9 deg,
+                # which the daemon's IMU times (a few us off the force grid) used to
+                # turn into yaw error.
+                dtb = ti - t_j
+                cx = w[1] * mz - w[2] * my
+                cy = w[2] * mx - w[0] * mz
+                cz = w[0] * my - w[1] * mx
+                mx, my, mz = mx + dtb * cx, my + dtb * cy, mz + dtb * cz
                 gx_ = r[0] * mx + r[1] * my + r[2] * mz
                 gy_ = r[3] * mx + r[4] * my + r[5] * mz
                 gz_ = r[6] * mx + r[7] * my + r[8] * mz
-                if s[S_MN] < cfg[C_MAG_LEARN]:
+                if s[S_MREFV] < 0.0:  # learning the reference direction
                     s[S_MSUM] += gx_
                     s[S_MSUM + 1] += gy_
                     s[S_MSUM + 2] += gz_
@@ -744,6 +777,19 @@ def _sample(j, q, w, xcol, x, s, acc, g, gu, h, rate, m6, cfg, imu_t, imu_gyro, 
                         nr = math.sqrt(s[S_MSUM] ** 2 + s[S_MSUM + 1] ** 2 + s[S_MSUM + 2] ** 2)
                         for i in range(3):
                             s[S_MREF + i] = s[S_MSUM + i] / nr
+                        # Averaging on pays while the mean's own noise is above the
+                        # uncertainty of the attitude it is rotated with (last update):
+                        # its yaw, and its tilt about the horizontal field times
+                        # tan(inclination) (the vertical field leaks into the horizontal
+                        # direction). The error of the mean then stays in every later yaw
+                        # measurement (the yaw sigma's floor, S_MREFV).
+                        d_r = s[S_MREF] * gu[0] + s[S_MREF + 1] * gu[1] + s[S_MREF + 2] * gu[2]
+                        hr2 = max(1.0 - d_r * d_r, 1e-4)
+                        var_ref = cfg[C_MAG_VAR] / (hr2 * s[S_MN])
+                        ysig2 = (s[S_SIG + 1] * s[S_SIG + 1]
+                                 + 0.5 * d_r * d_r / hr2 * s[S_SIG] * s[S_SIG])
+                        if s[S_MN] >= cfg[C_MAG_LEARN_MAX] or var_ref <= ysig2:
+                            s[S_MREFV] = var_ref + ysig2
                     used = True
                 else:
                     # horizontal parts (perpendicular to gravity) of reference and measurement

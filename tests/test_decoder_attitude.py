@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -118,6 +119,69 @@ def test_yaw_sigma_grows_without_imu_and_is_bounded_with_magnetometer() -> None:
     assert ym[-1] < 0.02 and ym[-1] < ys[-1] / 10
     _, yaw = _errors(withmag.quat, m.quat)
     assert np.degrees(yaw[50_000:]).max() < 3.0
+
+
+@pytest.mark.parametrize("imu_kind", ["none", "table3", "wt901"])
+def test_attitude_sigma_is_consistent_with_the_actual_error(imu_kind: str) -> None:
+    # The reported 1-sigma must say how far off the attitude is: RMS error / RMS sigma
+    # within a factor of 2.5 either way, tilt and yaw, over 5-60 s of the noisy paper case
+    # (the main job's motion; its gyro saturates the Table-3 IMU, so yaw rests on the
+    # magnetometer there). The yaw sigma used to be 6x too small with the magnetometer:
+    # its yaw measurement ignored that a tilt error moves the horizontal field too.
+    m, f = NOISY60
+    imu = cfg = None
+    if imu_kind != "none":
+        sub = Motion(*(getattr(m, k)[::5] for k in ("t", "acc", "eps", "quat", "body_rate")))
+        out = ImuSimulator(200.0, ImuErrorModel.preset(imu_kind), seed=1).apply(sub)
+        imu = ImuInput(out.t, out.gyro, out.acc, out.mag)
+        cfg = AttitudeConfig.wt901() if imu_kind == "wt901" else AttitudeConfig()
+    r = decoder.decode(MODEL, f, RATE, imu=imu, attitude_config=cfg)
+    err = _errors(r.quat, m.quat)
+    win = slice(5_000, None)
+    for k, name in enumerate(("tilt", "yaw")):
+        e_rms = math.sqrt(float(np.mean(err[k][win] ** 2)))
+        s_rms = math.sqrt(float(np.mean(r.attitude_sigma[win, k] ** 2)))
+        assert s_rms / 2.5 < e_rms < 2.5 * s_rms, (name, math.degrees(e_rms),
+                                                   math.degrees(s_rms))
+
+
+def test_fused_does_not_drift_on_noise_free_forces_over_40_s() -> None:
+    # On clean forces the integration is exact and the filter must leave it so: its
+    # gravity condition (a motion model, never exact) may move the tilt only as far as
+    # the process noise allows, and the alpha-bias walk was that allowance (at 1e-5
+    # rad/s^2/sqrt(s) the vehicle's da grew to 0.06 % in 40 s). With the Table-3 IMU
+    # the magnetometer's own noise (its learnt reference) sets the floor, below 0.1 %.
+    for name, bound in (("paper-table1", 0.005), ("vehicle", 0.03)):
+        m, f = _case(name, 40.0, noise=0.0)
+        r = decoder.decode(MODEL, f, RATE)
+        assert error_percent(r.acc, m.acc) <= bound, name
+        if name == "paper-table1":
+            withimu = decoder.decode(MODEL, f, RATE, imu=_imu(m))
+            assert error_percent(withimu.acc, m.acc) <= 0.1
+
+
+def test_magnetometer_between_force_samples_is_used_at_its_own_time() -> None:
+    # The daemon's IMU times fall between force samples (clock offset, jitter): an IMU
+    # sample is filtered at the next force sample, up to 1 ms later, when the paper
+    # motion has turned by up to 0.9 deg. The field is rotated back to its own time;
+    # without that, 0.4 ms off the grid gave yaw 0.88 deg RMS against 0.35 on the grid
+    # (sigma 0.47), the main job's overconfident yaw.
+    secs = 15.0
+    m5 = simulate(SCENARIOS["paper-table1"], 5 * RATE, secs)
+    m = Motion(*(getattr(m5, k)[::5] for k in ("t", "acc", "eps", "quat", "body_rate")))
+    f = forward_forces(MODEL, m.acc, m.eps, m.quat)
+    f = f + np.random.default_rng(1).normal(0.0, NOISE_N, f.shape)
+    yaw_rms = []
+    for shift in (0, 2):  # IMU samples at k / 200 s, and 0.4 ms later
+        sub = Motion(*(getattr(m5, k)[shift::25] for k in ("t", "acc", "eps", "quat",
+                                                             "body_rate")))
+        out = ImuSimulator(200.0, ImuErrorModel(), seed=1).apply(sub)
+        r = decoder.decode(MODEL, f, RATE, imu=ImuInput(out.t, out.gyro, out.acc, out.mag))
+        _, yaw = _errors(r.quat, m.quat)
+        yaw_rms.append(math.sqrt(float(np.mean(yaw[5_000:] ** 2))))
+        sig = math.sqrt(float(np.mean(r.attitude_sigma[5_000:, 1] ** 2)))
+        assert yaw_rms[-1] < 1.5 * sig
+    assert yaw_rms[1] < 1.2 * yaw_rms[0]
 
 
 SPLIT = _case("vehicle", 20.0)
@@ -380,3 +444,34 @@ def test_fused_with_wt901_config_is_split_invariant() -> None:
         assert np.abs(a - b).max() <= 1e-9 * max(1.0, float(np.abs(b).max())), name
     snap = json.loads(json.dumps(dec.attitude_state()))  # JSON-clean with this config
     assert snap["config"]["motion_time_from_displacement"] is True
+
+
+def _allan(x: np.ndarray, n: int) -> float:
+    k = len(x) // n
+    means = x[:k * n].reshape(k, n, -1).mean(axis=1)
+    return math.sqrt(0.5 * float(np.mean(np.diff(means, axis=0) ** 2)))
+
+
+def test_table3_dph_bias_is_a_bounded_gauss_markov_with_its_allan_floor() -> None:
+    from imu.sim import GM_ALLAN_PEAK, SimImuSource
+
+    model = ImuErrorModel.table3_dph()
+    assert model.gyro_instability_model == "gauss-markov"
+    rate = 10.0  # the bias process alone (the simulator's 20 Hz low-pass needs > 40 Hz)
+    sim = ImuSimulator(rate, replace(model, bandwidth_hz=math.inf), seed=5)
+    b = np.concatenate([sim._bias_walk(50_000) for _ in range(4)])  # 20,000 s, deg/s
+    # its Allan deviation peaks at the table's 6 deg/h, at 1.89 correlation times
+    peak = _allan(b, round(1.89 * model.gyro_instability_corr_s * rate)) * 3600.0
+    assert 5.0 < peak < 7.0, peak
+    # bounded: the std stays at B / 0.618 (a random walk would grow without end)
+    sd = float(b[len(b) // 2:].std()) * 3600.0
+    assert 0.75 * 6.0 / GM_ALLAN_PEAK < sd < 1.25 * 6.0 / GM_ALLAN_PEAK, sd
+    # the filter's random-walk equivalent: std * sqrt(2 / corr)
+    assert math.isclose(model.gyro_bias_walk_dps(),
+                        6.0 / 3600.0 / GM_ALLAN_PEAK * math.sqrt(2.0 / 100.0))
+    assert math.isclose(ImuErrorModel.table3().gyro_bias_walk_dps(), 0.1)
+    # the sim URL knows the preset; a bad process name is refused
+    src = SimImuSource("sim://imu-rest?model=table3-dph&realtime=false&rate=100")
+    assert src.model == ImuErrorModel.table3_dph()
+    with pytest.raises(ValueError, match="gyro_instability_model"):
+        ImuErrorModel(gyro_instability_model="flicker")
