@@ -46,16 +46,11 @@ IMU_RATE = 200.0
 REST_S = 10.0  # IMU data at rest given to imufusion before the run (gyro offset calibration)
 
 
-# the filter's model of each simulated IMU (what a user would take from its datasheet)
+# the filter's model of each simulated IMU (what a user would take from its datasheet):
+# AttitudeConfig.for_imu, as the decode service takes it from decoder.imu_model
 FILTER_CONFIG: dict[str, Callable[[], AttitudeConfig]] = {
-    "table3": AttitudeConfig,
-    # the same IMU with its zero instability read as 6 deg/h (a Gauss-Markov bias): the
-    # filter is told its short-term bias walk, and the two settings of a stable gyro
-    # (as AttitudeConfig.wt901; docs/decoder.md)
-    "table3-dph": lambda: AttitudeConfig(
-        gyro_bias_walk_dps=ImuErrorModel.table3_dph().gyro_bias_walk_dps(),
-        gyro_rel_error=0.002, motion_time_from_displacement=True),
-    "wt901": AttitudeConfig.wt901,
+    name: (lambda name=name: AttitudeConfig.for_imu(name))  # type: ignore[misc]
+    for name in ("table3", "table3-dph", "wt901")
 }
 
 

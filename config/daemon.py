@@ -15,7 +15,7 @@ from typing import Any
 
 from config.tomlfile import read_toml
 
-IMU_MODELS = ("table3", "wt901")  # reference-IMU error models the fused filter knows
+IMU_MODELS = ("table3", "table3-dph", "wt901")  # reference-IMU error models the fused filter knows
 DEFAULT_RAW_ENDPOINT = "tcp://127.0.0.1:5600"
 DEFAULT_DECODED_ENDPOINT = "tcp://127.0.0.1:5601"
 DEFAULT_RECORDER_STATUS_ENDPOINT = "tcp://127.0.0.1:5602"
@@ -69,8 +69,9 @@ class DecoderSection:
     # The reference IMU, for the fused filter and the clock-offset estimate.
     imu_rate_hz: float = 200.0  # its sample rate (its internal low-pass runs there)
     imu_bandwidth_hz: float = 20.0  # its low-pass corner (Table 3: 20 Hz)
-    # Its error model, which tunes the fused filter: "table3" (the paper's IMU) or "wt901"
-    # (a WitMotion WT901 / MPU-9250: a far more stable gyro; docs/decoder.md).
+    # Its error model, which tunes the fused filter: "table3" (the paper's IMU), "table3-dph"
+    # (the same, its zero instability read as 6 deg/h: docs/imu.md) or "wt901" (a WitMotion
+    # WT901 / MPU-9250: a far more stable gyro; docs/decoder.md).
     imu_model: str = "table3"
     imu_gyro_range_dps: float = 0.0  # its gyro range; 0 = the imu_model's (300 or 2000)
     # IMU timestamps minus the true sample times, subtracted before fusion; with

@@ -163,6 +163,26 @@ class AttitudeConfig:
         base.update(changes)
         return cls(**base)  # type: ignore[arg-type]
 
+    @classmethod
+    def table3_dph(cls, **changes: Any) -> AttitudeConfig:
+        """The paper's Table-3 IMU with its zero instability read as 6 deg/h, a Gauss-Markov
+        bias (imu.sim.ImuErrorModel.table3_dph, correlation time 100 s assumed): the filter
+        is told the short-term growth of that bias, sqrt(2 / 100 s) of its std, 3.8e-4
+        deg/s per sqrt(s), and, the gyro being stable, the two settings of `wt901`."""
+        base = dict(gyro_bias_walk_dps=3.817e-4, gyro_rel_error=0.002,
+                    motion_time_from_displacement=True)
+        base.update(changes)
+        return cls(**base)  # type: ignore[arg-type]
+
+    @classmethod
+    def for_imu(cls, imu_model: str, **changes: Any) -> AttitudeConfig:
+        """The tuning for a reference-IMU error model (config decoder.imu_model): "table3"
+        (the defaults), "table3-dph" or "wt901"."""
+        makers = {"table3": cls, "table3-dph": cls.table3_dph, "wt901": cls.wt901}
+        if imu_model not in makers:
+            raise ValueError(f"unknown IMU model {imu_model!r} (known: {', '.join(makers)})")
+        return makers[imu_model](**changes)  # type: ignore[operator]
+
     def __post_init__(self) -> None:
         if not (isinstance(self.update_every, int) and self.update_every >= 1):
             raise ValueError(f"update_every must be an integer >= 1, got {self.update_every!r}")

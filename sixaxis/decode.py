@@ -225,12 +225,11 @@ class DecodeService:
                         "leak_hz = 0: integrating the forces alone")
             self.attitude = "integrate"
         d = cfg.decoder
-        base = decoder.AttitudeConfig.wt901 if d.imu_model == "wt901" else decoder.AttitudeConfig
         changes: dict[str, Any] = {"imu_rate_hz": d.imu_rate_hz,
                                    "imu_bandwidth_hz": d.imu_bandwidth_hz}
         if d.imu_gyro_range_dps > 0:
             changes["gyro_range_dps"] = d.imu_gyro_range_dps
-        self.attitude_config = base(**changes)
+        self.attitude_config = decoder.AttitudeConfig.for_imu(d.imu_model, **changes)
         self.imu_mount = np.asarray(cfg.decoder.imu_mount, dtype=float)
         self.imu_mount /= np.linalg.norm(self.imu_mount)
         self.imu_mount_source = "decoder.imu_mount"

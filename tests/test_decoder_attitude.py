@@ -475,3 +475,19 @@ def test_table3_dph_bias_is_a_bounded_gauss_markov_with_its_allan_floor() -> Non
     assert src.model == ImuErrorModel.table3_dph()
     with pytest.raises(ValueError, match="gyro_instability_model"):
         ImuErrorModel(gyro_instability_model="flicker")
+
+
+def test_the_filter_is_tuned_from_the_imu_model_the_config_names() -> None:
+    """decoder.imu_model -> AttitudeConfig.for_imu: the filter is told the bias growth of
+    the IMU error model of the same name (imu.sim), and an unknown name is refused."""
+    from config.daemon import from_dict
+
+    dph = AttitudeConfig.for_imu("table3-dph")
+    sim = ImuErrorModel.table3_dph().gyro_bias_walk_dps()
+    assert abs(dph.gyro_bias_walk_dps - sim) < 1e-3 * sim
+    assert AttitudeConfig.for_imu("wt901").gyro_range_dps == 2000.0
+    assert AttitudeConfig.for_imu("table3") == AttitudeConfig()
+    assert AttitudeConfig.for_imu("table3", gyro_range_dps=500.0).gyro_range_dps == 500.0
+    with pytest.raises(ValueError, match="unknown IMU model 'bno055'"):
+        AttitudeConfig.for_imu("bno055")
+    assert from_dict({"decoder": {"imu_model": "table3-dph"}}).decoder.imu_model == "table3-dph"
