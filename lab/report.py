@@ -273,6 +273,12 @@ def build(path: str | Path, preset: str | None = None,
     sf = dec["specific_force"][di]
     eb = dec["eps_body"][di]
     svc = _decoder_settings(run)
+    # The estimator that made the decoded samples, as they say (a `sixaxis redecode`
+    # output keeps the stored configuration but may have used another): the report
+    # names it and times that one.
+    recorded = [str(a) for a in np.unique(dec["attitude"])] if "attitude" in dec.arrays else []
+    if len(recorded) == 1 and recorded[0] in decoder.ATTITUDES:
+        svc.attitude = recorded[0]
     cfg = run.config.decoder
     mount = np.asarray(svc.imu_mount, dtype=float)
 

@@ -124,6 +124,11 @@ def test_raw_topics_copied_byte_for_byte_decoded_replaced_and_recorded(
     assert meta["source_file"] == str(rec.resolve())
     assert meta["sixaxis_version"] == rd._version() != ""
     assert res["seconds"] == pytest.approx(len(forces.sample_index) / 1000.0)
+    # a report of the output names (and times) the estimator that made its samples, not
+    # the one in the stored configuration
+    from lab.report import build
+
+    assert build(out).data["recording"]["attitude"] == "integrate"
 
 
 def test_same_options_reproduce_the_live_decoder(rec: Path, tmp_path: Path) -> None:
