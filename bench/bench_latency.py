@@ -40,7 +40,13 @@ from bench_soak import _children, _free_ports, _sample
 
 
 def make_recording(rate: float, seconds: float, block_ms: float, out: Path) -> Path:
-    """`seconds` of the simulated sensor's raw/forces, recorded as the daemon would."""
+    """`seconds` of the simulated sensor's raw/forces, recorded as the daemon would.
+
+    Reused when `out` already holds one (the simulator takes about a minute for 10 s at
+    200 kHz on a loaded machine; `--cache` keeps them between runs)."""
+    done = sorted(out.glob("sixaxis-*.mcap")) if out.is_dir() else []
+    if done:
+        return done[0]
     from daq.sim import SimForceSource
     from recording.writer import Recorder
     from wire import codec
@@ -116,16 +122,41 @@ def analyse(rec_dir: Path, skip_s: float) -> dict[str, np.ndarray]:
         if i < len(ends) and p > 0:
             extra.append((p - raw_pub[int(ends[i])][0]) / 1e6)
     out["decoded - raw"] = np.array(extra)
+    # The latest decoded blocks, to tell a one-time stall from a steady tail: (seconds of
+    # data since the first measured block, decoded publish latency ms).
+    lat = [((last + 1) / rate, (p - t) / 1e6) for last, p, t in dec if p > 0]
+    t_first = min((t for t, _ in lat), default=0.0)
+    worst = sorted(lat, key=lambda x: -x[1])[:3]
+    out["_worst"] = np.array([(t - t_first, ms) for t, ms in worst])
     out["_rate"] = np.array([rate])
     return out
 
 
+def _wait_for_children(proc: subprocess.Popen[str], names: set[str],
+                       timeout: float) -> dict[int, str]:
+    """The children of `sixaxis run` once all of `names` are running (or at the timeout).
+
+    `run` starts acquire only after decode is READY, which on a new installation
+    includes compiling the decoder's kernels (up to minutes on a loaded machine): the
+    warm-up is counted from here, not from the start of `run`."""
+    deadline = time.monotonic() + timeout
+    kids: dict[int, str] = {}
+    while time.monotonic() < deadline and proc.poll() is None:
+        kids = _children(proc.pid)
+        if names <= set(kids.values()):
+            break
+        time.sleep(0.5)
+    return kids
+
+
 def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s: float,
-            compression: str, tmp: Path) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
-    src_dir = tmp / f"src-{rate:g}"
+            compression: str, tmp: Path, cache: Path, attitude: str | None,
+            chunk_mb: float | None
+            ) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
+    src_dir = cache / f"src-{rate:g}Hz-{loop_s:g}s-{block_ms:g}ms"
     t0 = time.monotonic()
     recording = make_recording(rate, loop_s, block_ms, src_dir)
-    print(f"  recording of {loop_s:g} s at {rate:g} Hz made in {time.monotonic() - t0:.1f} s",
+    print(f"  recording of {loop_s:g} s at {rate:g} Hz ready in {time.monotonic() - t0:.1f} s",
           file=sys.stderr)
     p1, p2, p3 = _free_ports(3)
     rec_dir = tmp / f"rec-{rate:g}"
@@ -134,17 +165,24 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s:
         f'[acquire]\ndaq = "replay://{recording}?speed=1&loop=true"\nimu = ""\n'
         f'endpoint = "tcp://127.0.0.1:{p1}"\n'
         f'[decoder]\nendpoint = "tcp://127.0.0.1:{p2}"\n'
-        f'[recorder]\ndirectory = "{rec_dir}"\nstatus_endpoint = "tcp://127.0.0.1:{p3}"\n'
+        + (f'attitude = "{attitude}"\n' if attitude else "")
+        + f'[recorder]\ndirectory = "{rec_dir}"\nstatus_endpoint = "tcp://127.0.0.1:{p3}"\n'
         f'compression = "{compression}"\n'
-        f'[service]\nstate_dir = "{tmp / "state"}"\n')
+        + (f"chunk_mb = {chunk_mb:g}\n" if chunk_mb else "")
+        + f'[service]\nstate_dir = "{tmp / "state"}"\n')
     proc = subprocess.Popen([sys.executable, "-m", "sixaxis.cli", "run", "--config", str(cfg),
                              "--quiet"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             cwd=tmp)
     cpu: dict[str, float] = {}
+    skip_s = 0.0
     try:
+        t_run = time.monotonic()
+        kids = _wait_for_children(proc, {"record", "decode", "acquire"}, 600.0)
+        t_acq = time.monotonic()
+        # Replay time zero is the acquisition's start: skip its first `warmup` s of data.
+        skip_s = warmup
         time.sleep(warmup)
-        kids = _children(proc.pid)
         pids = {proc.pid: "run", **kids}
         a = {p: _sample(p)[1] for p in pids}
         ta = time.monotonic()
@@ -153,6 +191,7 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s:
         dt = time.monotonic() - ta
         for p, name in pids.items():
             cpu[name] = cpu.get(name, 0.0) + 100 * (b[p] - a[p]) / dt
+        print(f"  acquire started {t_acq - t_run:.1f} s after run", file=sys.stderr)
         # Stop the services (SIGTERM: each drains and the recorder closes its file), then
         # skip `run`'s self-check, which would read gigabytes at 200 kHz.
         proc.send_signal(signal.SIGTERM)
@@ -169,8 +208,7 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.communicate()
-    # Startup (numba compile, subscriptions) until warm-up, and the stop: not measured.
-    stats = analyse(rec_dir, skip_s=warmup - 3.0)
+    stats = analyse(rec_dir, skip_s=skip_s)
     return stats, cpu, proc.returncode
 
 
@@ -179,25 +217,36 @@ def main() -> int:
                                  formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 20000.0, 200000.0])
     ap.add_argument("--seconds", type=float, default=60.0, help="measured time per rate")
-    ap.add_argument("--warmup", type=float, default=12.0)
+    ap.add_argument("--warmup", type=float, default=12.0,
+                    help="seconds after the acquisition started before measuring")
     ap.add_argument("--block-ms", type=float, default=100.0)
     ap.add_argument("--loop-s", type=float, default=10.0,
                     help="length of the recording that is replayed in a loop")
     ap.add_argument("--compression", default="zstd", help="recorder.compression")
+    ap.add_argument("--chunk-mb", type=float, default=None, help="recorder.chunk_mb")
+    ap.add_argument("--attitude", default=None,
+                    help="decoder.attitude (default: the daemon's, fused)")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="keep the replayed recordings here between runs")
     args = ap.parse_args()
     env_note = os.environ.get("OPENBLAS_NUM_THREADS", "unset (the CLI pins 1)")
     print(f"latency: replay source paced at speed 1, blocks of {args.block_ms:g} ms, "
           f"{args.seconds:g} s measured after {args.warmup:g} s, recorder "
-          f"{args.compression}, OPENBLAS_NUM_THREADS {env_note}; ms as p50 / p99 / max")
+          f"{args.compression}, attitude {args.attitude or 'default (fused)'}, "
+          f"OPENBLAS_NUM_THREADS {env_note}; ms as p50 / p99 / max")
     print("| rate | raw publish | decoded publish | decoded - raw | raw to recorder "
           "| decoded to recorder | blocks | CPU (run+acquire+decode+record) |")
     print("|---:|---|---|---|---|---|---:|---|")
+    notes = []
     with tempfile.TemporaryDirectory(prefix="sixaxis-latency-") as d:
+        cache = args.cache or Path(d)
+        cache.mkdir(parents=True, exist_ok=True)
         for rate in args.rates:
             tmp = Path(d) / f"{rate:g}"
             tmp.mkdir()
             stats, cpu, _ = run_one(rate, args.seconds, args.warmup, args.block_ms,
-                                     args.loop_s, args.compression, tmp)
+                                     args.loop_s, args.compression, tmp, cache,
+                                     args.attitude, args.chunk_mb)
             total = sum(cpu.values())
             parts = "+".join(f"{cpu.get(k, 0):.0f}" for k in ("run", "acquire", "decode",
                                                                  "record"))
@@ -206,6 +255,11 @@ def main() -> int:
                   f"| {_pcts(stats['raw to recorder'])} | {_pcts(stats['decoded to recorder'])} "
                   f"| {len(stats['decoded publish'])} | {total:.0f} % ({parts}) |",
                   flush=True)
+            worst = ", ".join(f"{ms:.0f} ms at {t:.1f} s" for t, ms in stats["_worst"])
+            notes.append(f"{rate / 1000:g} kHz: latest decoded blocks (seconds of data after "
+                         f"the first measured one): {worst}")
+    for line in notes:
+        print(line)
     return 0
 
 

@@ -58,8 +58,13 @@ BLOCK_TOPICS = (TOPIC_FORCES, TOPIC_IMU, TOPIC_DECODED)  # holes counted in samp
 RECORDER_SOURCE = "recorder"  # header.source of the recorder's own gap records
 
 
-def block_len(msg: Message) -> int:
+Live = Message | codec.Head  # a live message, decoded or read as far as its header
+
+
+def block_len(msg: Live) -> int:
     """Samples in a block message; 1 for a view sample; 0 for the rest."""
+    if isinstance(msg, codec.Head):
+        return msg.samples if msg.header.first_sample >= 0 else 0
     if msg.header.first_sample < 0:
         return 0
     fields = reader.SAMPLE_FIELDS.get(type(msg))
@@ -78,7 +83,7 @@ class StreamState:
     utc_ns: int  # its header.utc_ns: tells a restarted publisher's messages from old ones
 
     @classmethod
-    def of(cls, msg: Message) -> StreamState:
+    def of(cls, msg: Live) -> StreamState:
         h = msg.header
         return cls(h.seq, h.first_sample + block_len(msg) if h.first_sample >= 0 else -1,
                    h.rate_hz, h.utc_ns)
@@ -283,13 +288,18 @@ class CatchUp:
         self._status("info" if not self.counters["gaps"] else "warning", text)
         return took
 
-    def admit(self, topic: str, payload: bytes, msg: Message) -> None:
-        """One live message: written unless already written; holes before it filled."""
+    def admit(self, topic: str, payload: bytes, msg: Live,
+              log_time_ns: int | None = None) -> None:
+        """One live message: written unless already written; holes before it filled.
+
+        `msg` is the decoded message or its `codec.Head` (`codec.peek`): only the header,
+        the sample count and, for a gap record, the message itself are used.
+        `log_time_ns`: its receive time (default: now)."""
         key = (topic, msg.header.source)
         st = self.state.get(key)
         seq = msg.header.seq
         if (st is None and seq == 0) or (st is not None and seq == st.seq + 1):
-            self._write(key, topic, payload, msg)
+            self._write(key, topic, payload, msg, log_time_ns=log_time_ns)
             return
         if st is not None and seq <= st.seq and msg.header.utc_ns <= st.utc_ns:
             self.counters["duplicates"] += 1  # also fetched from the backlog
@@ -312,7 +322,7 @@ class CatchUp:
                 else "not in the publisher's backlog (unreachable)")
             self._hole(key, st, msg, None if restarted else seq - st.seq - 1, reason, pub)
         self._pending.pop(key, None)
-        self._write(key, topic, payload, msg)
+        self._write(key, topic, payload, msg, log_time_ns=log_time_ns)
 
     def close(self) -> None:
         for p in self._pubs:
@@ -374,7 +384,7 @@ class CatchUp:
         return pub.started_utc_ns > st.utc_ns + 2_000_000_000
 
     def _reconcile(self, key: StreamKey, pub: _Publisher, listing: Reply | None,
-                   live: tuple[int, Message] | None) -> bool:
+                   live: tuple[int, Live] | None) -> bool:
         """Write the backlog's messages of `key` after what is written (before `live`).
 
         False when the backlog did not answer. A hole it reports with nothing after it
@@ -454,7 +464,7 @@ class CatchUp:
                    if g.stream == topic and g.header.source != RECORDER_SOURCE
                    and lo < g.header.first_sample <= hi)
 
-    def _hole(self, key: StreamKey, st: StreamState, after: Message, messages: int | None,
+    def _hole(self, key: StreamKey, st: StreamState, after: Live, messages: int | None,
               reason: str, pub: _Publisher | None = None) -> None:
         topic, source = key
         h = after.header
@@ -499,13 +509,15 @@ class CatchUp:
         self._status("warning", f"gap in {topic} ({source}): {lost} samples before sample "
                                 f"{first_after} lost for good: {reason}")
 
-    def _write(self, key: StreamKey, topic: str, payload: bytes, msg: Message,
-               caught_up: bool = False) -> None:
+    def _write(self, key: StreamKey, topic: str, payload: bytes, msg: Live,
+               caught_up: bool = False, log_time_ns: int | None = None) -> None:
         h = msg.header
-        self.recorder.write(topic, payload, time.time_ns(), h.utc_ns, h.seq)
+        self.recorder.write(topic, payload, time.time_ns() if log_time_ns is None
+                            else log_time_ns, h.utc_ns, h.seq)
         self.state[key] = StreamState.of(msg)
-        if isinstance(msg, Gap):
-            self._seen_gaps.append(msg)
+        whole = msg.message if isinstance(msg, codec.Head) else msg
+        if isinstance(whole, Gap):
+            self._seen_gaps.append(whole)
         if caught_up:
             self.counters["caught_up"] += 1
 

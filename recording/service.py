@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -18,6 +19,9 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+RECEIVE_QUEUE = 256  # messages received, not yet written (then the ZeroMQ queue fills)
+
+
 class RecorderService:
     """Receives every topic and records it; never blocks the publishers.
 
@@ -26,6 +30,14 @@ class RecorderService:
     the Recorder's (dropped and counted, retried). Status events and, every
     `status_period_s`, the counters go out on `status_publisher` (component
     "recorder") and into the recording itself.
+
+    Two threads: a receiver takes each message off the socket as it arrives, reads it
+    only as far as its header (`Subscriber.peek`: the payload is written as it came,
+    its arrays are never converted) and stamps the MCAP log_time; the loop in `run`
+    writes. Closing a chunk (compression, the write to the file) takes tens of ms at
+    200 kHz and releases the GIL: the receiver goes on meanwhile, so log_time is the
+    receive time, not the end of the previous chunk's write. At most `RECEIVE_QUEUE`
+    messages wait between the two; beyond that the ZeroMQ queue fills as before.
     """
 
     def __init__(
@@ -40,6 +52,8 @@ class RecorderService:
     ) -> None:
         self.recorder = recorder
         self.subscriber = subscriber
+        if subscriber is not None:
+            subscriber.peek = True  # the arrays are written as received, never converted
         self.status_publisher = status_publisher
         self.status_period_s = status_period_s
         self.poll_s = poll_s
@@ -97,14 +111,20 @@ class RecorderService:
         notify("READY=1")
         if self.catchup is not None:
             self.catchup.start()  # subscribed already: the live stream waits in the queue
+        inbox: queue.Queue[tuple[bus.Received, int]] = queue.Queue(RECEIVE_QUEUE)
+        done = threading.Event()  # the receiver's stop: after `stop`, once it has returned
+        receiver = threading.Thread(target=self._receive, args=(inbox, done),
+                                    name="recorder-receive", daemon=True)
+        receiver.start()
         next_status = time.monotonic() + self.status_period_s
         try:
             while not stop.is_set():
-                rx = self.subscriber.recv(timeout=self.poll_s)
-                if rx is not None:
-                    self._handle(rx)
-                else:
+                try:
+                    rx, log_time = inbox.get(timeout=self.poll_s)
+                except queue.Empty:
                     self.recorder.tick()
+                else:
+                    self._handle(rx, log_time)
                 while self._events:
                     level, text = self._events.pop(0)
                     self._send_status(level, text)
@@ -116,19 +136,45 @@ class RecorderService:
                     c = self.recorder.counters
                     notify(f"STATUS={c.written} messages recorded, {c.dropped} dropped")
         finally:
+            done.set()
+            receiver.join(timeout=max(1.0, 5 * self.poll_s))
+            while True:  # received before the stop: written too
+                try:
+                    rx, log_time = inbox.get_nowait()
+                except queue.Empty:
+                    break
+                self._handle(rx, log_time)
             notify("STOPPING=1")
             self.recorder.close()
 
-    def _handle(self, rx: bus.Received) -> None:
-        log_time = time.time_ns()
+    def _receive(self, inbox: queue.Queue[tuple[bus.Received, int]],
+                 done: threading.Event) -> None:
+        """The receiver thread: the only user of the subscriber's socket once `run` is on."""
+        while not done.is_set():
+            rx = self.subscriber.recv(timeout=self.poll_s)
+            if rx is None:
+                continue
+            item = (rx, time.time_ns())
+            while not done.is_set():
+                try:
+                    inbox.put(item, timeout=self.poll_s)
+                    break
+                except queue.Full:  # the writer is behind: the ZeroMQ queue takes the rest
+                    continue
+
+    def _handle(self, rx: bus.Received, log_time: int | None = None) -> None:
+        log_time = time.time_ns() if log_time is None else log_time
         self.missed += rx.missed
-        if rx.message is None:
+        head = rx.head
+        if head is None and rx.message is not None:  # a subscriber not in peek mode
+            head = codec.peek(rx.topic, rx.payload)
+        if head is None:
             self.rejected += 1
             if self.rejected == 1 or self.rejected % 1000 == 0:
                 log.warning("not recorded (%d so far): %s: %s", self.rejected, rx.topic, rx.error)
             return
         if self.catchup is not None:  # writes it unless already written, fills holes
-            self.catchup.admit(rx.topic, rx.payload, rx.message)
+            self.catchup.admit(rx.topic, rx.payload, head, log_time)
             return
-        h = rx.message.header
+        h = head.header
         self.recorder.write(rx.topic, rx.payload, log_time, h.utc_ns, h.seq)

@@ -517,6 +517,9 @@ class Received:
     # Latest mode: older messages of this topic (same source) that arrived and were
     # superseded by this one without being delivered (not lost on the bus).
     skipped: int = 0
+    # Peek mode (Subscriber.peek): the header and sample count, the arrays left unread;
+    # `message` is then None for the block topics. None when it did not decode.
+    head: codec.Head | None = None
 
 
 @dataclass
@@ -545,6 +548,7 @@ class Subscriber:
         rcvhwm: int | None = None,
         context: zmq.Context[Any] | None = None,
         latest: bool = False,
+        peek: bool = False,
     ) -> None:
         """`topics` are ZeroMQ prefixes (None: everything); `curve_dir` is shorthand
         for curve=client_keys(curve_dir, client_name).
@@ -556,6 +560,10 @@ class Subscriber:
         no older than its own cycle, instead of working through a queue of old messages.
         The receive queue is then small (`LATEST_RCVHWM`), which bounds the client's
         memory; `rcvhwm` overrides it (default otherwise `DEFAULT_RCVHWM`).
+
+        `peek`: read each message only as far as its header (`codec.peek`: `head` is set,
+        `message` is None for the block topics, whose arrays stay unread); for a client
+        that passes the payload on as it is (the recorder). Also settable later.
         """
         if rcvhwm is None:
             rcvhwm = LATEST_RCVHWM if latest else DEFAULT_RCVHWM
@@ -604,6 +612,7 @@ class Subscriber:
         }
         self.errors_by_topic: dict[str, int] = {}
         self.latest = latest
+        self.peek = peek
         # Latest mode: the newest undelivered frames per (topic, source), oldest first.
         self._newest: dict[tuple[str, str], tuple[list[bytes], int]] = {}
         self._odd = 0  # keys for frames that cannot be keyed (kept, never superseded)
@@ -687,19 +696,33 @@ class Subscriber:
             self.counters["framing_errors"] += 1
             return Received(raw_topic.decode("utf-8", "replace"), payload, None,
                             "topic frame is not UTF-8")
+        if self.peek:
+            return self._process_peek(topic, payload)
         try:
             msg = codec.decode(topic, payload)
         except codec.DecodeError as exc:
-            self.counters["decode_errors"] += 1
-            self.errors_by_topic[topic] = self.errors_by_topic.get(topic, 0) + 1
-            # A rejected message was still sent: when its header can be read, account its
-            # seq, so that it is counted once (rejected), not a second time as missed.
-            peek = codec.peek_seq(payload)
-            missed = self._account(topic, *peek) if peek is not None else 0
-            return Received(topic, payload, None, str(exc), missed)
+            return self._rejected(topic, payload, exc)
         self.counters["decoded"] += 1
         return Received(topic, payload, msg, None,
                         self._account(topic, msg.header.seq, msg.header.source))
+
+    def _process_peek(self, topic: str, payload: bytes) -> Received:
+        try:
+            head = codec.peek(topic, payload)
+        except codec.DecodeError as exc:
+            return self._rejected(topic, payload, exc)
+        self.counters["decoded"] += 1
+        return Received(topic, payload, head.message, None,
+                        self._account(topic, head.header.seq, head.header.source), head=head)
+
+    def _rejected(self, topic: str, payload: bytes, exc: codec.DecodeError) -> Received:
+        self.counters["decode_errors"] += 1
+        self.errors_by_topic[topic] = self.errors_by_topic.get(topic, 0) + 1
+        # A rejected message was still sent: when its header can be read, account its
+        # seq, so that it is counted once (rejected), not a second time as missed.
+        peek = codec.peek_seq(payload)
+        missed = self._account(topic, *peek) if peek is not None else 0
+        return Received(topic, payload, None, str(exc), missed)
 
     def _account(self, topic: str, seq: int, src: str) -> int:
         g = self.gaps.get(topic)

@@ -419,6 +419,114 @@ def peek_seq(data: bytes) -> tuple[int, str] | None:
     return seq, source
 
 
+@dataclasses.dataclass(frozen=True)
+class Head:
+    """A message read as far as its header (`peek`): what a recorder needs of it.
+
+    `samples`: the block's sample count for the block topics (first dimension of its
+    first array), 1 for a view sample, 0 for the rest. `message`: the whole message
+    for the topics `peek` decodes in full (status, gap, view: small), else None.
+    """
+
+    topic: str
+    header: Header
+    samples: int
+    message: Message | None = None
+
+
+# Topics whose arrays `peek` leaves unread: the large ones, at the sample rate.
+PEEK_BLOCK_TOPICS: Final = frozenset((TOPIC_FORCES, TOPIC_IMU, TOPIC_DECODED))
+_CBOR_MAP: Final = 5  # major type of a CBOR map
+_TAG40_ARRAY2: Final = b"\xd8\x28\x82"  # tag 40 (1-byte form), then an array of 2
+
+
+def _map_length(fp: io.BytesIO) -> int:
+    """The pair count of the definite-length CBOR map at `fp` (DecodeError otherwise)."""
+    first = fp.read(1)
+    if not first or first[0] >> 5 != _CBOR_MAP:
+        raise DecodeError("message must be a CBOR map")
+    info = first[0] & 0x1F
+    if info < 24:
+        return info
+    if info > 27:  # 28-30 reserved, 31 indefinite length (never written by this codec)
+        raise DecodeError("message must be a definite-length CBOR map")
+    width = 1 << (info - 24)
+    raw = fp.read(width)
+    if len(raw) != width:
+        raise DecodeError("not valid CBOR: truncated map header")
+    return int.from_bytes(raw, "big")
+
+
+def _peek_block(topic: str, data: bytes) -> Head:
+    """Header and sample count of a block message, without reading its arrays.
+
+    The map is read key by key (this codec writes topic, header, units, then the
+    arrays); at the first array only its dims are read, the typed-array bytes are not
+    touched. Checked: CBOR map, topic, header (types, schema version), units and the
+    first array's tag and rank. Not checked: the arrays themselves (dtype tags, byte
+    counts, 0/1 booleans) and trailing bytes: `decode` is the full check.
+    """
+    fp = io.BytesIO(data)  # shares `data`'s buffer: nothing is copied
+    dec = cbor2.CBORDecoder(fp)
+    topic_seen = False
+    header: Header | None = None
+    arrays = ARRAYS[topic]
+    try:
+        for _ in range(_map_length(fp)):
+            key = dec.decode()
+            if key in arrays and header is not None:
+                spec = arrays[key]
+                if fp.read(3) != _TAG40_ARRAY2:
+                    raise DecodeError(f"field {key!r}: expected an RFC 8746 array (tag 40)")
+                dims = dec.decode()
+                if (type(dims) is not list or len(dims) != len(spec.shape)
+                        or not all(type(d) is int and d >= 0 for d in dims)):
+                    raise DecodeError(f"field {key!r}: dims {dims!r}, expected "
+                                      f"{_fmt_shape(spec.shape)}")
+                if not topic_seen:
+                    raise DecodeError(f"{topic}: missing field 'topic'")
+                return Head(topic, header, dims[0])
+            value = dec.decode()
+            if key == "topic":
+                if value != topic:
+                    raise DecodeError(f"payload is a {value!r} message, expected {topic!r}")
+                topic_seen = True
+            elif key == "header":
+                header = _header_in(value)
+            elif key == "units":
+                if not isinstance(value, dict):
+                    raise DecodeError("units: expected a map")
+                for k, unit in value.items():  # the units of the fields it carries
+                    if k in m.UNITS[topic] and unit != m.UNITS[topic][k]:
+                        raise DecodeError(f"units: field {k!r} in {unit!r}, this decoder "
+                                          f"expects {m.UNITS[topic][k]!r}")
+    except DecodeError:
+        raise
+    except Exception as exc:  # cbor2 raises several types on garbage; fold them into one
+        raise DecodeError(f"not valid CBOR: {exc}") from exc
+    if not topic_seen:
+        raise DecodeError(f"{topic}: missing field 'topic'")
+    if header is None:
+        raise DecodeError(f"{topic}: missing field 'header'")
+    raise DecodeError(f"{topic}: no array field")
+
+
+def peek(topic: str, data: bytes) -> Head:
+    """Payload bytes of `topic` -> its `Head`, reading no more than the header for the
+    block topics (raw/forces, raw/imu, decoded); other topics are decoded in full.
+
+    For a recorder, which writes the payload as received: the cost does not grow with
+    the block size (`decode` converts every array). Raises only DecodeError, for
+    anything `decode` would reject in the part read (see `_peek_block`).
+    """
+    if topic not in PEEK_BLOCK_TOPICS:
+        msg = decode(topic, data)
+        return Head(topic, msg.header, 1 if topic == TOPIC_VIEW else 0, msg)
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise DecodeError(f"payload must be bytes, got {type(data).__name__}")
+    return _peek_block(topic, bytes(data) if not isinstance(data, bytes) else data)
+
+
 def restamp_publish(topic: str, data: bytes, publish_mono_ns: int) -> bytes:
     """`data` with header.publish_mono_ns set, other keys and values unchanged (their
     order too); `data` itself when it is not a message whose header can be read.
