@@ -10,11 +10,16 @@ A service that runs for months must not grow. Two modes:
   samples out = raw/forces and decoded samples found in the recordings, each file
   scanned as soon as it is closed (before retention deletes it), with holes counted.
   If the chain cannot take `--speed`, the losses show (the bus drops, never blocks).
+  `--speed 0`: as fast as the chain goes, lossless: the replay source publishes as fast
+  as possible and `bus.lossless = true` makes the acquisition's and the decoder's
+  publishers wait for the slowest subscriber (back-pressure) instead of dropping; the
+  run ends when `--hours` of data have been recorded (or at `--max-wall`).
 - `--mode sim`: the simulated DAQ paced in real time for `--seconds` (the old soak).
 
 Resident memory, CPU and open file descriptors of each process are sampled from /proc
 every `--every` seconds; the baseline is each process's own value after `--warmup`.
 
+    .venv/bin/python bench/bench_soak.py --hours 24 --speed 0 --max-wall 3600
     .venv/bin/python bench/bench_soak.py --hours 24 --speed 100
     .venv/bin/python bench/bench_soak.py --mode sim --seconds 300 --rate 20000
 """
@@ -129,7 +134,8 @@ def main() -> int:
                                  formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--mode", choices=("replay", "sim"), default="replay")
     ap.add_argument("--hours", type=float, default=24.0, help="replay: hours of data")
-    ap.add_argument("--speed", type=float, default=100.0, help="replay: x real time")
+    ap.add_argument("--speed", type=float, default=100.0,
+                    help="replay: x real time; 0 = as fast as the chain goes, lossless")
     ap.add_argument("--loop-s", type=float, default=60.0, help="replay: recording length")
     ap.add_argument("--rotate-mb", type=float, default=50.0)
     ap.add_argument("--keep-gb", type=float, default=0.5)
@@ -153,7 +159,8 @@ def main() -> int:
         from bench_latency import make_recording
 
         src = make_recording(1000.0, args.loop_s, 100.0, tmp / "src")
-        wall = min(args.hours * 3600 / args.speed, args.max_wall)
+        wall = (min(args.hours * 3600 / args.speed, args.max_wall) if args.speed > 0
+                else args.max_wall)
         daq = f"replay://{src}?speed={args.speed:g}&loop=true"
         imu = ""
         extra = f"rotate_mb = {args.rotate_mb:g}\nkeep_gb = {args.keep_gb:g}\n"
@@ -168,19 +175,31 @@ def main() -> int:
         f'[decoder]\nendpoint = "tcp://127.0.0.1:{p2}"\n'
         f'[recorder]\ndirectory = "{rec}"\nstatus_endpoint = "tcp://127.0.0.1:{p3}"\n'
         f'{extra}[service]\nstate_dir = "{tmp / "state"}"\n'
-        + (f"[bus]\nbacklog_s = {args.backlog_s:g}\n" if args.backlog_s is not None else ""))
+        + "[bus]\n"
+        + (f"backlog_s = {args.backlog_s:g}\n" if args.backlog_s is not None else "")
+        + ("lossless = true\n" if args.mode == "replay" and args.speed == 0 else ""))
     run = subprocess.Popen([sys.executable, "-m", "sixaxis.cli", "run", "--config", str(cfg),
                             "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                            text=True, cwd=tmp)
     scanner = FileScanner(rec)
     series: dict[str, list[tuple[float, float, float, int]]] = {}
     counters: dict[str, dict[str, int]] = {}
+    target = args.hours * 3600 * 1000  # samples of 1 kHz data
     try:
-        time.sleep(5)
-        kids = _children(run.pid)
+        deadline = time.monotonic() + 600  # decode compiles its kernels before acquire starts
+        kids: dict[int, str] = {}
+        while time.monotonic() < deadline and run.poll() is None:
+            kids = _children(run.pid)
+            if {"record", "decode", "acquire"} <= set(kids.values()):
+                break
+            time.sleep(0.5)
+        kids = {run.pid: "run", **kids}
         series = {name: [] for name in kids.values()}
         t0 = time.monotonic()
         while time.monotonic() - t0 < wall and run.poll() is None:
+            if (args.mode == "replay"
+                    and scanner.status.get("acquire", {}).get("force_samples", 0) >= target):
+                break
             now = time.monotonic() - t0
             for pid, name in kids.items():
                 try:
@@ -213,18 +232,24 @@ def main() -> int:
     else:
         print(f"soak (sim): {elapsed:.0f} s at {args.rate:g} Hz x 12 channels (+ IMU 200 Hz), "
               f"sampled every {args.every:g} s, baseline after {args.warmup:g} s")
-    print("| process | RSS at baseline MB | RSS at end MB | end / baseline | growth MB/hour "
+    print("| process | RSS at baseline MB | RSS at end MB | end / baseline | fitted slope "
+          "MB/h of wall time | fitted growth over the run | RSS min / max after baseline "
           "| fds at baseline / end | median CPU % of a core |")
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, rows in series.items():
         base = [r for r in rows if r[0] >= args.warmup]
         if len(base) < 3:
-            print(f"| {name} | (too few samples) | | | | | |")
+            print(f"| {name} | (too few samples) | | | | | | | |")
             continue
         (ta, ra, _, fa), (tb, rb, _, fb) = base[0], base[-1]
-        growth = (rb - ra) / (tb - ta) * 3600.0
+        # Least-squares line through every sample after the baseline: a trend, where two
+        # end points would show the noise of the allocator's high-water marks.
+        fit = statistics.linear_regression([r[0] for r in base], [r[1] for r in base])
+        fitted_growth = fit.slope * (tb - ta) / (fit.intercept + fit.slope * ta)
         cpu = [100 * (b[2] - a[2]) / (b[0] - a[0]) for a, b in itertools.pairwise(base)]
-        print(f"| {name} | {ra:.1f} | {rb:.1f} | {rb / ra:.3f} | {growth:+.1f} "
+        rss = [r[1] for r in base]
+        print(f"| {name} | {ra:.1f} | {rb:.1f} | {rb / ra:.3f} | {fit.slope * 3600:+.2f} "
+              f"| {100 * fitted_growth:+.2f} % | {min(rss):.1f} / {max(rss):.1f} "
               f"| {fa} / {fb} | {statistics.median(cpu):.0f} |")
     if args.mode == "replay":
         acq = counters.get("acquire", {})
@@ -240,6 +265,12 @@ def main() -> int:
         print(f"recorder: received {r.get('received', '?')}, dropped {r.get('dropped', '?')}, "
               f"missed upstream {r.get('missed_upstream', '?')}, files {r.get('files', '?')}, "
               f"deleted by retention {r.get('deleted', '?')}")
+        dec = counters.get("decoder", {})
+        lost = {k: v for k, v in dec.items() if "lost" in k or "missed" in k}
+        print(f"decoder (final status): {lost}")
+        fs = acq.get("force_samples", 0)
+        print(f"data: {fs / 3.6e6:.2f} h of 1 kHz data in {elapsed:.0f} s of wall time = "
+              f"{fs / 1000 / max(elapsed, 1e-9):.0f} x real time")
     for line in out.splitlines():
         if line.startswith("self-check"):
             print(line)

@@ -103,6 +103,11 @@ class BusSection:
     # them beside its endpoint (tcp port + 1000): a restarted recorder catches up.
     backlog_s: float = 30.0  # 0 = no backlog
     backlog_mb: float = 256.0
+    # The acquisition's and the decoder's publishers wait for a subscriber whose queue is
+    # full (ZMQ_XPUB_NODROP) instead of dropping: for a replay as fast as possible
+    # (replay://...?speed=0), where the slowest service sets the pace and nothing is
+    # lost. Never with hardware: a stalled client would stall the acquisition.
+    lossless: bool = False
 
 
 @dataclass

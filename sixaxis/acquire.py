@@ -143,6 +143,7 @@ class AcquireService:
             allow_insecure=cfg.bus.allow_insecure,
             backlog_s=cfg.bus.backlog_s,
             backlog_mb=cfg.bus.backlog_mb,
+            lossless=cfg.bus.lossless,
         )
         self.stats = AcquireStats()
         self._status_seq_source = f"acquire:{cfg.acquire.daq}"

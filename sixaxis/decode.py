@@ -963,7 +963,8 @@ class DecodeService:
                              curve_dir=cfg.bus.curve_dir or None)
         pub = bus.Publisher(cfg.decoder.endpoint, curve_dir=cfg.bus.curve_dir or None,
                             allow_insecure=cfg.bus.allow_insecure,
-                            backlog_s=cfg.bus.backlog_s, backlog_mb=cfg.bus.backlog_mb)
+                            backlog_s=cfg.bus.backlog_s, backlog_mb=cfg.bus.backlog_mb,
+                            lossless=cfg.bus.lossless)
         period = cfg.service.status_period_s
         wd = sdnotify.watchdog_period_s()
         if wd is not None:
