@@ -85,9 +85,10 @@ def analyse(rec_dir: Path, skip_s: float) -> dict[str, np.ndarray]:
     from wire import codec
 
     raw_pub: dict[int, tuple[int, int]] = {}  # last sample index -> (publish, last mono)
-    dec: list[tuple[int, int, int]] = []  # (last index, publish, last mono)
+    dec: list[tuple[int, int, int, float]] = []  # (last index, publish, last mono, rec ms)
     rec_raw: list[float] = []
-    rec_dec: list[float] = []
+    every: list[tuple[float, float, int]] = []  # (s of data, decoded publish ms, samples)
+    raw_end = -1  # the last raw sample index, warm-up included
     rate = 0.0
     for path in sorted(rec_dir.glob("sixaxis-*.mcap")):
         for raw in iter_raw(path, ["raw/forces", "decoded"], allow_truncated=True):
@@ -97,37 +98,45 @@ def analyse(rec_dir: Path, skip_s: float) -> dict[str, np.ndarray]:
             if n == 0 or h.rate_hz <= 0:
                 continue
             rate = h.rate_hz
-            if h.first_sample < skip_s * rate:
-                continue
             last_dt = round((n - 1) * 1e9 / h.rate_hz)
             last = h.first_sample + n - 1
+            if raw.topic == "raw/forces":
+                raw_end = max(raw_end, last)
+            elif h.publish_mono_ns > 0:
+                every.append(((last + 1) / rate,
+                              (h.publish_mono_ns - h.mono_ns - last_dt) / 1e6, n))
+            if h.first_sample < skip_s * rate:
+                continue
             rec_ms = (raw.log_time_ns - (h.utc_ns + last_dt)) / 1e6
             if raw.topic == "raw/forces":
                 raw_pub[last] = (h.publish_mono_ns, h.mono_ns + last_dt)
                 rec_raw.append(rec_ms)
             else:
-                dec.append((last, h.publish_mono_ns, h.mono_ns + last_dt))
-                rec_dec.append(rec_ms)
+                dec.append((last, h.publish_mono_ns, h.mono_ns + last_dt, rec_ms))
+    # A decoded block needs the sample after its last one (look-ahead): the decoder's
+    # final block, whose last sample no raw block follows, is published by its finish()
+    # at the stop, up to seconds after the acquisition ended. Not live latency: left out.
+    at_stop = [d for d in dec if d[0] >= raw_end]
+    dec = [d for d in dec if d[0] < raw_end]
     out: dict[str, np.ndarray] = {
         "raw publish": np.array([(p - t) / 1e6 for p, t in raw_pub.values() if p > 0]),
-        "decoded publish": np.array([(p - t) / 1e6 for _, p, t in dec if p > 0]),
+        "decoded publish": np.array([(p - t) / 1e6 for _, p, t, _ in dec if p > 0]),
         "raw to recorder": np.array(rec_raw),
-        "decoded to recorder": np.array(rec_dec),
+        "decoded to recorder": np.array([r for *_, r in dec]),
     }
     # The raw block that completed a decoded block holds its last sample + 1 (look-ahead).
     ends = np.array(sorted(raw_pub))
     extra = []
-    for last, p, _ in dec:
+    for last, p, _, _ in dec:
         i = np.searchsorted(ends, last + 1)
         if i < len(ends) and p > 0:
             extra.append((p - raw_pub[int(ends[i])][0]) / 1e6)
     out["decoded - raw"] = np.array(extra)
     # The latest decoded blocks, to tell a one-time stall from a steady tail: (seconds of
-    # data since the first measured block, decoded publish latency ms).
-    lat = [((last + 1) / rate, (p - t) / 1e6) for last, p, t in dec if p > 0]
-    t_first = min((t for t, _ in lat), default=0.0)
-    worst = sorted(lat, key=lambda x: -x[1])[:3]
-    out["_worst"] = np.array([(t - t_first, ms) for t, ms in worst])
+    # data since the acquisition started, decoded publish latency ms, samples), warm-up
+    # and the final block included.
+    out["_worst"] = np.array(sorted(every, key=lambda x: -x[1])[:4])
+    out["_at_stop"] = np.array([(p - t) / 1e6 for _, p, t, _ in at_stop])
     out["_rate"] = np.array([rate])
     return out
 
@@ -255,9 +264,12 @@ def main() -> int:
                   f"| {_pcts(stats['raw to recorder'])} | {_pcts(stats['decoded to recorder'])} "
                   f"| {len(stats['decoded publish'])} | {total:.0f} % ({parts}) |",
                   flush=True)
-            worst = ", ".join(f"{ms:.0f} ms at {t:.1f} s" for t, ms in stats["_worst"])
-            notes.append(f"{rate / 1000:g} kHz: latest decoded blocks (seconds of data after "
-                         f"the first measured one): {worst}")
+            worst = ", ".join(f"{ms:.0f} ms at {t:.1f} s ({k:.0f} samples)"
+                              for t, ms, k in stats["_worst"])
+            notes.append(f"{rate / 1000:g} kHz: latest decoded blocks, warm-up and the final "
+                         f"one included (at s of data since the acquisition started): {worst}; "
+                         f"final block(s) published at the stop, left out: "
+                         + (", ".join(f"{x:.0f} ms" for x in stats["_at_stop"]) or "none"))
     for line in notes:
         print(line)
     return 0

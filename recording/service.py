@@ -20,6 +20,8 @@ log = logging.getLogger(__name__)
 
 
 RECEIVE_QUEUE = 256  # messages received, not yet written (then the ZeroMQ queue fills)
+DRAIN_QUIET_S = 0.3  # at the stop: the queue is drained until nothing came for this long
+DRAIN_MAX_S = 5.0  # ... or for at most this long
 
 
 class RecorderService:
@@ -144,8 +146,22 @@ class RecorderService:
                 except queue.Empty:
                     break
                 self._handle(rx, log_time)
+            self._drain()
             notify("STOPPING=1")
             self.recorder.close()
+
+    def _drain(self) -> None:
+        """At the stop, what is already queued on the socket is recorded too (upstream
+        stops first under `sixaxis run`): until it is quiet for `DRAIN_QUIET_S`, for at
+        most `DRAIN_MAX_S` (live publishers that go on must not hold the stop)."""
+        if self.subscriber is None:
+            return
+        end = time.monotonic() + DRAIN_MAX_S
+        while time.monotonic() < end:
+            rx = self.subscriber.recv(timeout=DRAIN_QUIET_S)
+            if rx is None:
+                break
+            self._handle(rx, time.time_ns())
 
     def _receive(self, inbox: queue.Queue[tuple[bus.Received, int]],
                  done: threading.Event) -> None:

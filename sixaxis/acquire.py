@@ -44,6 +44,7 @@ from wire.messages import (
 )
 
 log = logging.getLogger("sixaxis.acquire")
+LOSSLESS_LINGER_MS = 10_000  # bus.lossless: the queued tail leaves before the exit
 
 
 @dataclass
@@ -357,7 +358,9 @@ class AcquireService:
                 self.states.close()  # a clean stop ends the stream
             if self._own_publisher:
                 time.sleep(0.2)  # let ZeroMQ flush the last messages before closing (linger)
-                self.publisher.close()
+                # Lossless: a full queue (1000 blocks) waits for the decoder; give it time.
+                self.publisher.close(linger_ms=LOSSLESS_LINGER_MS if self.publisher.lossless
+                                     else 100)
         log.info("acquisition ended (%s): %s", finished_reason, self.stats.as_counters())
         return 0
 

@@ -1041,7 +1041,8 @@ class DecodeService:
             publish(self.status(self._bus_counters(sub)))
             save()
             time.sleep(0.2)  # let the last messages leave before the socket closes
-            pub.close(linger_ms=1000)
+            # Lossless: up to a full queue still waits for the recorder.
+            pub.close(linger_ms=10_000 if pub.lossless else 1000)
             sub.close()
         log.info("decoder ended: %s", self.stats.as_counters())
         return 0
