@@ -21,12 +21,14 @@ class RecordingFactory:
 
     def get(self, daq: str = "sim://paper-table1?rate=1000&ac=false&noise=0.0002",
             imu: str = "sim://paper-table1?rate=200", duration_s: float = 6.0,
-            decoder: str = "", calibration: str = "", sensor: str = "") -> Path:
+            decoder: str = "", calibration: str = "", sensor: str = "",
+            extra: str = "") -> Path:
         """The recording of a `sixaxis run --duration duration_s` with these sources.
 
         `decoder` / `sensor` are extra TOML lines of those sections; `calibration` is
-        the text of a calibration file for the acquisition (acquire.calibration)."""
-        key = (daq, imu, str(duration_s), decoder, calibration, sensor)
+        the text of a calibration file for the acquisition (acquire.calibration); `extra`
+        more TOML sections (e.g. a [bus] section)."""
+        key = (daq, imu, str(duration_s), decoder, calibration, sensor, extra)
         if key in self._made:
             return self._made[key]
         folder = self.root / f"run{len(self._made)}"
@@ -46,7 +48,7 @@ class RecordingFactory:
             f"imu_wait_ms = 3000.0\nimu_gap_ms = 6000.0\n{decoder}\n"
             f'[recorder]\ndirectory = "{folder / "rec"}"\n'
             f'status_endpoint = "tcp://127.0.0.1:{p3}"\n'
-            f'[service]\nstate_dir = "{folder / "state"}"\n')
+            f'[service]\nstate_dir = "{folder / "state"}"\n{extra}')
         proc = subprocess.run(
             [sys.executable, "-m", "sixaxis.cli", "run", "--config", str(cfg),
              "--duration", str(duration_s)],

@@ -81,6 +81,9 @@ def run(args: argparse.Namespace) -> int:
         ok = sup.run(stop, args.duration, tick=live.tick if live else None)
     if live is not None:
         live.poll(0.0)
+        if cfg.bus.lossless:  # it stops reading now: lossless publishers must not wait for it
+            live.close()
+            live = None
     codes = sup.stop()
     if live is not None:
         live.close()
