@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 RECEIVE_QUEUE = 256  # messages received, not yet written (then the ZeroMQ queue fills)
 DRAIN_QUIET_S = 0.3  # at the stop: the queue is drained until nothing came for this long
-DRAIN_MAX_S = 5.0  # ... or for at most this long
+DRAIN_MAX_S = 2.0  # ... or for at most this long (live publishers that go on)
 
 
 class RecorderService:
