@@ -62,6 +62,7 @@ class RecorderService:
         self.rejected = 0  # messages that did not decode: not recorded
         self.missed = 0  # upstream seq gaps seen by the subscriber
         self._events: list[tuple[str, str]] = []
+        self._leftover: tuple[bus.Received, int] | None = None  # see _receive
         recorder.on_status = self._on_status
         self.catchup = catchup  # recording.catchup: backlog catch-up, dedupe, gap records
         if catchup is not None:
@@ -139,13 +140,16 @@ class RecorderService:
                     notify(f"STATUS={c.written} messages recorded, {c.dropped} dropped")
         finally:
             done.set()
-            receiver.join(timeout=max(1.0, 5 * self.poll_s))
+            receiver.join(timeout=10.0)  # it returns within poll_s; the socket is then ours
             while True:  # received before the stop: written too
                 try:
                     rx, log_time = inbox.get_nowait()
                 except queue.Empty:
                     break
                 self._handle(rx, log_time)
+            if self._leftover is not None:
+                self._handle(*self._leftover)
+                self._leftover = None
             self._drain()
             notify("STOPPING=1")
             self.recorder.close()
@@ -171,12 +175,14 @@ class RecorderService:
             if rx is None:
                 continue
             item = (rx, time.time_ns())
-            while not done.is_set():
+            while True:
                 try:
                     inbox.put(item, timeout=self.poll_s)
                     break
                 except queue.Full:  # the writer is behind: the ZeroMQ queue takes the rest
-                    continue
+                    if done.is_set():  # taken off the socket: `run` writes it after the rest
+                        self._leftover = item
+                        return
 
     def _handle(self, rx: bus.Received, log_time: int | None = None) -> None:
         log_time = time.time_ns() if log_time is None else log_time
