@@ -15,7 +15,12 @@ daemon's own recording is read back; every message carries `header.publish_mono_
 - recorder:         MCAP log_time (UTC at the recorder) - UTC of the last sample, for
                     raw/forces and decoded
 
-Blocks acquired during the warm-up are left out. CPU: user+system time of every process
+Blocks acquired during the warm-up (counted from the acquisition's start) are left out,
+and so is the decoder's final block: it holds the stream's last sample, which no raw
+block follows (look-ahead), and is published by the decoder's finish() at the stop,
+0.8-1.4 s later (the "one block ~0.8 s late" of earlier runs); the four latest decoded
+blocks, warm-up and final one included, are listed under the table. The decoder is the
+daemon's default (fused) unless `--attitude`. CPU: user+system time of every process
 of the daemon (supervisor, acquire, decode, record) over the measured window, from /proc,
 summed (100 % = one core).
 
