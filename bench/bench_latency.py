@@ -15,7 +15,12 @@ daemon's own recording is read back; every message carries `header.publish_mono_
 - recorder:         MCAP log_time (UTC at the recorder) - UTC of the last sample, for
                     raw/forces and decoded
 
-Blocks acquired during the warm-up are left out. CPU: user+system time of every process
+Blocks acquired during the warm-up (counted from the acquisition's start) are left out,
+and so is the decoder's final block: it holds the stream's last sample, which no raw
+block follows (look-ahead), and is published by the decoder's finish() at the stop,
+0.8-1.4 s later (the "one block ~0.8 s late" of earlier runs); the four latest decoded
+blocks, warm-up and final one included, are listed under the table. The decoder is the
+daemon's default (fused) unless `--attitude`. CPU: user+system time of every process
 of the daemon (supervisor, acquire, decode, record) over the measured window, from /proc,
 summed (100 % = one core).
 
@@ -40,7 +45,13 @@ from bench_soak import _children, _free_ports, _sample
 
 
 def make_recording(rate: float, seconds: float, block_ms: float, out: Path) -> Path:
-    """`seconds` of the simulated sensor's raw/forces, recorded as the daemon would."""
+    """`seconds` of the simulated sensor's raw/forces, recorded as the daemon would.
+
+    Reused when `out` already holds one (the simulator takes about a minute for 10 s at
+    200 kHz on a loaded machine; `--cache` keeps them between runs)."""
+    done = sorted(out.glob("sixaxis-*.mcap")) if out.is_dir() else []
+    if done:
+        return done[0]
     from daq.sim import SimForceSource
     from recording.writer import Recorder
     from wire import codec
@@ -79,9 +90,10 @@ def analyse(rec_dir: Path, skip_s: float) -> dict[str, np.ndarray]:
     from wire import codec
 
     raw_pub: dict[int, tuple[int, int]] = {}  # last sample index -> (publish, last mono)
-    dec: list[tuple[int, int, int]] = []  # (last index, publish, last mono)
+    dec: list[tuple[int, int, int, float]] = []  # (last index, publish, last mono, rec ms)
     rec_raw: list[float] = []
-    rec_dec: list[float] = []
+    every: list[tuple[float, float, int]] = []  # (s of data, decoded publish ms, samples)
+    raw_end = -1  # the last raw sample index, warm-up included
     rate = 0.0
     for path in sorted(rec_dir.glob("sixaxis-*.mcap")):
         for raw in iter_raw(path, ["raw/forces", "decoded"], allow_truncated=True):
@@ -91,41 +103,74 @@ def analyse(rec_dir: Path, skip_s: float) -> dict[str, np.ndarray]:
             if n == 0 or h.rate_hz <= 0:
                 continue
             rate = h.rate_hz
-            if h.first_sample < skip_s * rate:
-                continue
             last_dt = round((n - 1) * 1e9 / h.rate_hz)
             last = h.first_sample + n - 1
+            if raw.topic == "raw/forces":
+                raw_end = max(raw_end, last)
+            elif h.publish_mono_ns > 0:
+                every.append(((last + 1) / rate,
+                              (h.publish_mono_ns - h.mono_ns - last_dt) / 1e6, n))
+            if h.first_sample < skip_s * rate:
+                continue
             rec_ms = (raw.log_time_ns - (h.utc_ns + last_dt)) / 1e6
             if raw.topic == "raw/forces":
                 raw_pub[last] = (h.publish_mono_ns, h.mono_ns + last_dt)
                 rec_raw.append(rec_ms)
             else:
-                dec.append((last, h.publish_mono_ns, h.mono_ns + last_dt))
-                rec_dec.append(rec_ms)
+                dec.append((last, h.publish_mono_ns, h.mono_ns + last_dt, rec_ms))
+    # A decoded block needs the sample after its last one (look-ahead): the decoder's
+    # final block, whose last sample no raw block follows, is published by its finish()
+    # at the stop, up to seconds after the acquisition ended. Not live latency: left out.
+    at_stop = [d for d in dec if d[0] >= raw_end]
+    dec = [d for d in dec if d[0] < raw_end]
     out: dict[str, np.ndarray] = {
         "raw publish": np.array([(p - t) / 1e6 for p, t in raw_pub.values() if p > 0]),
-        "decoded publish": np.array([(p - t) / 1e6 for _, p, t in dec if p > 0]),
+        "decoded publish": np.array([(p - t) / 1e6 for _, p, t, _ in dec if p > 0]),
         "raw to recorder": np.array(rec_raw),
-        "decoded to recorder": np.array(rec_dec),
+        "decoded to recorder": np.array([r for *_, r in dec]),
     }
     # The raw block that completed a decoded block holds its last sample + 1 (look-ahead).
     ends = np.array(sorted(raw_pub))
     extra = []
-    for last, p, _ in dec:
+    for last, p, _, _ in dec:
         i = np.searchsorted(ends, last + 1)
         if i < len(ends) and p > 0:
             extra.append((p - raw_pub[int(ends[i])][0]) / 1e6)
     out["decoded - raw"] = np.array(extra)
+    # The latest decoded blocks, to tell a one-time stall from a steady tail: (seconds of
+    # data since the acquisition started, decoded publish latency ms, samples), warm-up
+    # and the final block included.
+    out["_worst"] = np.array(sorted(every, key=lambda x: -x[1])[:4])
+    out["_at_stop"] = np.array([(p - t) / 1e6 for _, p, t, _ in at_stop])
     out["_rate"] = np.array([rate])
     return out
 
 
+def _wait_for_children(proc: subprocess.Popen[str], names: set[str],
+                       timeout: float) -> dict[int, str]:
+    """The children of `sixaxis run` once all of `names` are running (or at the timeout).
+
+    `run` starts acquire only after decode is READY, which on a new installation
+    includes compiling the decoder's kernels (up to minutes on a loaded machine): the
+    warm-up is counted from here, not from the start of `run`."""
+    deadline = time.monotonic() + timeout
+    kids: dict[int, str] = {}
+    while time.monotonic() < deadline and proc.poll() is None:
+        kids = _children(proc.pid)
+        if names <= set(kids.values()):
+            break
+        time.sleep(0.5)
+    return kids
+
+
 def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s: float,
-            compression: str, tmp: Path) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
-    src_dir = tmp / f"src-{rate:g}"
+            compression: str, tmp: Path, cache: Path, attitude: str | None,
+            chunk_mb: float | None
+            ) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
+    src_dir = cache / f"src-{rate:g}Hz-{loop_s:g}s-{block_ms:g}ms"
     t0 = time.monotonic()
     recording = make_recording(rate, loop_s, block_ms, src_dir)
-    print(f"  recording of {loop_s:g} s at {rate:g} Hz made in {time.monotonic() - t0:.1f} s",
+    print(f"  recording of {loop_s:g} s at {rate:g} Hz ready in {time.monotonic() - t0:.1f} s",
           file=sys.stderr)
     p1, p2, p3 = _free_ports(3)
     rec_dir = tmp / f"rec-{rate:g}"
@@ -134,17 +179,24 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s:
         f'[acquire]\ndaq = "replay://{recording}?speed=1&loop=true"\nimu = ""\n'
         f'endpoint = "tcp://127.0.0.1:{p1}"\n'
         f'[decoder]\nendpoint = "tcp://127.0.0.1:{p2}"\n'
-        f'[recorder]\ndirectory = "{rec_dir}"\nstatus_endpoint = "tcp://127.0.0.1:{p3}"\n'
+        + (f'attitude = "{attitude}"\n' if attitude else "")
+        + f'[recorder]\ndirectory = "{rec_dir}"\nstatus_endpoint = "tcp://127.0.0.1:{p3}"\n'
         f'compression = "{compression}"\n'
-        f'[service]\nstate_dir = "{tmp / "state"}"\n')
+        + (f"chunk_mb = {chunk_mb:g}\n" if chunk_mb else "")
+        + f'[service]\nstate_dir = "{tmp / "state"}"\n')
     proc = subprocess.Popen([sys.executable, "-m", "sixaxis.cli", "run", "--config", str(cfg),
                              "--quiet"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             cwd=tmp)
     cpu: dict[str, float] = {}
+    skip_s = 0.0
     try:
+        t_run = time.monotonic()
+        kids = _wait_for_children(proc, {"record", "decode", "acquire"}, 600.0)
+        t_acq = time.monotonic()
+        # Replay time zero is the acquisition's start: skip its first `warmup` s of data.
+        skip_s = warmup
         time.sleep(warmup)
-        kids = _children(proc.pid)
         pids = {proc.pid: "run", **kids}
         a = {p: _sample(p)[1] for p in pids}
         ta = time.monotonic()
@@ -153,6 +205,7 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s:
         dt = time.monotonic() - ta
         for p, name in pids.items():
             cpu[name] = cpu.get(name, 0.0) + 100 * (b[p] - a[p]) / dt
+        print(f"  acquire started {t_acq - t_run:.1f} s after run", file=sys.stderr)
         # Stop the services (SIGTERM: each drains and the recorder closes its file), then
         # skip `run`'s self-check, which would read gigabytes at 200 kHz.
         proc.send_signal(signal.SIGTERM)
@@ -169,8 +222,7 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.communicate()
-    # Startup (numba compile, subscriptions) until warm-up, and the stop: not measured.
-    stats = analyse(rec_dir, skip_s=warmup - 3.0)
+    stats = analyse(rec_dir, skip_s=skip_s)
     return stats, cpu, proc.returncode
 
 
@@ -179,25 +231,36 @@ def main() -> int:
                                  formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 20000.0, 200000.0])
     ap.add_argument("--seconds", type=float, default=60.0, help="measured time per rate")
-    ap.add_argument("--warmup", type=float, default=12.0)
+    ap.add_argument("--warmup", type=float, default=12.0,
+                    help="seconds after the acquisition started before measuring")
     ap.add_argument("--block-ms", type=float, default=100.0)
     ap.add_argument("--loop-s", type=float, default=10.0,
                     help="length of the recording that is replayed in a loop")
     ap.add_argument("--compression", default="zstd", help="recorder.compression")
+    ap.add_argument("--chunk-mb", type=float, default=None, help="recorder.chunk_mb")
+    ap.add_argument("--attitude", default=None,
+                    help="decoder.attitude (default: the daemon's, fused)")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="keep the replayed recordings here between runs")
     args = ap.parse_args()
     env_note = os.environ.get("OPENBLAS_NUM_THREADS", "unset (the CLI pins 1)")
     print(f"latency: replay source paced at speed 1, blocks of {args.block_ms:g} ms, "
           f"{args.seconds:g} s measured after {args.warmup:g} s, recorder "
-          f"{args.compression}, OPENBLAS_NUM_THREADS {env_note}; ms as p50 / p99 / max")
+          f"{args.compression}, attitude {args.attitude or 'default (fused)'}, "
+          f"OPENBLAS_NUM_THREADS {env_note}; ms as p50 / p99 / max")
     print("| rate | raw publish | decoded publish | decoded - raw | raw to recorder "
           "| decoded to recorder | blocks | CPU (run+acquire+decode+record) |")
     print("|---:|---|---|---|---|---|---:|---|")
+    notes = []
     with tempfile.TemporaryDirectory(prefix="sixaxis-latency-") as d:
+        cache = args.cache or Path(d)
+        cache.mkdir(parents=True, exist_ok=True)
         for rate in args.rates:
             tmp = Path(d) / f"{rate:g}"
             tmp.mkdir()
             stats, cpu, _ = run_one(rate, args.seconds, args.warmup, args.block_ms,
-                                     args.loop_s, args.compression, tmp)
+                                     args.loop_s, args.compression, tmp, cache,
+                                     args.attitude, args.chunk_mb)
             total = sum(cpu.values())
             parts = "+".join(f"{cpu.get(k, 0):.0f}" for k in ("run", "acquire", "decode",
                                                                  "record"))
@@ -206,6 +269,14 @@ def main() -> int:
                   f"| {_pcts(stats['raw to recorder'])} | {_pcts(stats['decoded to recorder'])} "
                   f"| {len(stats['decoded publish'])} | {total:.0f} % ({parts}) |",
                   flush=True)
+            worst = ", ".join(f"{ms:.0f} ms at {t:.1f} s ({k:.0f} samples)"
+                              for t, ms, k in stats["_worst"])
+            notes.append(f"{rate / 1000:g} kHz: latest decoded blocks, warm-up and the final "
+                         f"one included (at s of data since the acquisition started): {worst}; "
+                         f"final block(s) published at the stop, left out: "
+                         + (", ".join(f"{x:.0f} ms" for x in stats["_at_stop"]) or "none"))
+    for line in notes:
+        print(line)
     return 0
 
 

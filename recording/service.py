@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import queue
 import shutil
 import threading
 import time
@@ -11,12 +12,17 @@ from typing import TYPE_CHECKING
 
 from recording.writer import Recorder
 from wire import bus, codec
-from wire.messages import TOPIC_STATUS, DecodedBlock, ForceBlock, Header, Status, now_ns
+from wire.messages import TOPIC_DECODED, TOPIC_FORCES, TOPIC_STATUS, Header, Status, now_ns
 
 if TYPE_CHECKING:
     from recording.catchup import CatchUp
 
 log = logging.getLogger(__name__)
+
+
+RECEIVE_QUEUE = 256  # messages received, not yet written (then the ZeroMQ queue fills)
+DRAIN_QUIET_S = 0.3  # at the stop: the queue is drained until nothing came for this long
+DRAIN_MAX_S = 2.0  # ... or for at most this long (live publishers that go on)
 
 
 class RecorderService:
@@ -27,6 +33,14 @@ class RecorderService:
     the Recorder's (dropped and counted, retried). Status events and, every
     `status_period_s`, the counters go out on `status_publisher` (component
     "recorder") and into the recording itself.
+
+    Two threads: a receiver takes each message off the socket as it arrives, reads it
+    only as far as its header (`Subscriber.peek`: the payload is written as it came,
+    its arrays are never converted) and stamps the MCAP log_time; the loop in `run`
+    writes. Closing a chunk (compression, the write to the file) takes tens of ms at
+    200 kHz and releases the GIL: the receiver goes on meanwhile, so log_time is the
+    receive time, not the end of the previous chunk's write. At most `RECEIVE_QUEUE`
+    messages wait between the two; beyond that the ZeroMQ queue fills as before.
     """
 
     def __init__(
@@ -41,6 +55,8 @@ class RecorderService:
     ) -> None:
         self.recorder = recorder
         self.subscriber = subscriber
+        if subscriber is not None:
+            subscriber.peek = True  # the arrays are written as received, never converted
         self.status_publisher = status_publisher
         self.status_period_s = status_period_s
         self.poll_s = poll_s
@@ -50,6 +66,8 @@ class RecorderService:
         # Worst delay from a force or decoded sample to its arrival here, over the status
         # period (ns; -1: none): the last stage of the live line's lags (sixaxis/liveline.py).
         self._lag_max_ns = -1
+
+        self._leftover: tuple[bus.Received, int] | None = None  # see _receive
         recorder.on_status = self._on_status
         self.catchup = catchup  # recording.catchup: backlog catch-up, dedupe, gap records
         if catchup is not None:
@@ -107,14 +125,20 @@ class RecorderService:
         notify("READY=1")
         if self.catchup is not None:
             self.catchup.start()  # subscribed already: the live stream waits in the queue
+        inbox: queue.Queue[tuple[bus.Received, int]] = queue.Queue(RECEIVE_QUEUE)
+        done = threading.Event()  # the receiver's stop: after `stop`, once it has returned
+        receiver = threading.Thread(target=self._receive, args=(inbox, done),
+                                    name="recorder-receive", daemon=True)
+        receiver.start()
         next_status = time.monotonic() + self.status_period_s
         try:
             while not stop.is_set():
-                rx = self.subscriber.recv(timeout=self.poll_s)
-                if rx is not None:
-                    self._handle(rx)
-                else:
+                try:
+                    rx, log_time = inbox.get(timeout=self.poll_s)
+                except queue.Empty:
                     self.recorder.tick()
+                else:
+                    self._handle(rx, log_time)
                 while self._events:
                     level, text = self._events.pop(0)
                     self._send_status(level, text)
@@ -127,26 +151,69 @@ class RecorderService:
                     c = self.recorder.counters
                     notify(f"STATUS={c.written} messages recorded, {c.dropped} dropped")
         finally:
+            done.set()
+            receiver.join(timeout=10.0)  # it returns within poll_s; the socket is then ours
+            while True:  # received before the stop: written too
+                try:
+                    rx, log_time = inbox.get_nowait()
+                except queue.Empty:
+                    break
+                self._handle(rx, log_time)
+            if self._leftover is not None:
+                self._handle(*self._leftover)
+                self._leftover = None
+            self._drain()
             notify("STOPPING=1")
             self.recorder.close()
 
-    def _handle(self, rx: bus.Received) -> None:
-        log_time = time.time_ns()
+    def _drain(self) -> None:
+        """At the stop, what is already queued on the socket is recorded too (upstream
+        stops first under `sixaxis run`): until it is quiet for `DRAIN_QUIET_S`, for at
+        most `DRAIN_MAX_S` (live publishers that go on must not hold the stop)."""
+        if self.subscriber is None:
+            return
+        end = time.monotonic() + DRAIN_MAX_S
+        while time.monotonic() < end:
+            rx = self.subscriber.recv(timeout=DRAIN_QUIET_S)
+            if rx is None:
+                break
+            self._handle(rx, time.time_ns())
+
+    def _receive(self, inbox: queue.Queue[tuple[bus.Received, int]],
+                 done: threading.Event) -> None:
+        """The receiver thread: the only user of the subscriber's socket once `run` is on."""
+        while not done.is_set():
+            rx = self.subscriber.recv(timeout=self.poll_s)
+            if rx is None:
+                continue
+            item = (rx, time.time_ns())
+            while True:
+                try:
+                    inbox.put(item, timeout=self.poll_s)
+                    break
+                except queue.Full:  # the writer is behind: the ZeroMQ queue takes the rest
+                    if done.is_set():  # taken off the socket: `run` writes it after the rest
+                        self._leftover = item
+                        return
+
+    def _handle(self, rx: bus.Received, log_time: int | None = None) -> None:
+        log_time = time.time_ns() if log_time is None else log_time
         self.missed += rx.missed
-        if rx.message is None:
+        head = rx.head
+        if head is None and rx.message is not None:  # a subscriber not in peek mode
+            head = codec.peek(rx.topic, rx.payload)
+        if head is None:
             self.rejected += 1
             if self.rejected == 1 or self.rejected % 1000 == 0:
                 log.warning("not recorded (%d so far): %s: %s", self.rejected, rx.topic, rx.error)
             return
-        msg = rx.message
-        if isinstance(msg, ForceBlock | DecodedBlock):
-            h = msg.header
-            n = msg.volts.shape[0] if isinstance(msg, ForceBlock) else msg.acc.shape[0]
-            if n and h.rate_hz > 0:
-                lag = time.monotonic_ns() - h.sample_mono_ns(n - 1)
-                self._lag_max_ns = max(self._lag_max_ns, lag)
+        if head.topic in (TOPIC_FORCES, TOPIC_DECODED) and head.samples and \
+                head.header.rate_hz > 0:
+            # from the block's last sample to its handling here (the header is enough)
+            lag = time.monotonic_ns() - head.header.sample_mono_ns(head.samples - 1)
+            self._lag_max_ns = max(self._lag_max_ns, lag)
         if self.catchup is not None:  # writes it unless already written, fills holes
-            self.catchup.admit(rx.topic, rx.payload, rx.message)
+            self.catchup.admit(rx.topic, rx.payload, head, log_time)
             return
-        h = rx.message.header
+        h = head.header
         self.recorder.write(rx.topic, rx.payload, log_time, h.utc_ns, h.seq)

@@ -982,7 +982,8 @@ class DecodeService:
                              curve_dir=cfg.bus.curve_dir or None)
         pub = bus.Publisher(cfg.decoder.endpoint, curve_dir=cfg.bus.curve_dir or None,
                             allow_insecure=cfg.bus.allow_insecure,
-                            backlog_s=cfg.bus.backlog_s, backlog_mb=cfg.bus.backlog_mb)
+                            backlog_s=cfg.bus.backlog_s, backlog_mb=cfg.bus.backlog_mb,
+                            lossless=cfg.bus.lossless)
         period = cfg.service.status_period_s
         wd = sdnotify.watchdog_period_s()
         if wd is not None:
@@ -1059,7 +1060,8 @@ class DecodeService:
             publish(self.status(self._bus_counters(sub)))
             save()
             time.sleep(0.2)  # let the last messages leave before the socket closes
-            pub.close(linger_ms=1000)
+            # Lossless: up to a full queue still waits for the recorder.
+            pub.close(linger_ms=10_000 if pub.lossless else 1000)
             sub.close()
         log.info("decoder ended: %s", self.stats.as_counters())
         return 0
