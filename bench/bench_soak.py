@@ -265,6 +265,14 @@ def main() -> int:
         print(f"recorder: received {r.get('received', '?')}, dropped {r.get('dropped', '?')}, "
               f"missed upstream {r.get('missed_upstream', '?')}, files {r.get('files', '?')}, "
               f"deleted by retention {r.get('deleted', '?')}")
+        written = r.get("files")
+        if isinstance(written, int) and written > scanner.files:
+            # retention outran the scan (a fast replay, small keep_gb): those files' samples
+            # show as holes above although the recorder wrote them; rerun with a larger
+            # --keep-gb to see every file
+            print(f"WARNING: {written - scanner.files} of {written} files were deleted by "
+                  f"retention before the scan reached them: the holes above include their "
+                  f"samples (use a larger --keep-gb)")
         dec = counters.get("decoder", {})
         lost = {k: v for k, v in dec.items() if "lost" in k or "missed" in k}
         print(f"decoder (final status): {lost}")
