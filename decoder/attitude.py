@@ -36,7 +36,7 @@ DEG = math.pi / 180.0
 
 ATTITUDES = ("integrate", "fused")
 DEFAULT_ATTITUDE = "fused"
-STATE_VERSION = 2
+STATE_VERSION = 3  # 3: the second motion band (45 error states)
 
 
 @dataclass
@@ -72,6 +72,12 @@ class ImuInput:
                 raise ValueError(f"ImuInput.mag must have shape ({t.shape[0]}, 3), "
                                  f"got {mag.shape}")
         return t, gyro, mag
+
+
+# The motion model of the stable-gyro presets (wt901, table3-dph): two bands per ground
+# axis, damping 0.3 (600 s, wave buoy, WT901: da z0 0.84 / 0.97 % in the 50-60 / 590-600
+# s windows against 0.86 / 1.05 with one band at 0.5; docs/decoder.md)
+STABLE_GYRO_MOTION: dict[str, Any] = {"motion_bands": 2, "motion_damping": 0.3}
 
 
 @dataclass(frozen=True)
@@ -118,6 +124,10 @@ class AttitudeConfig:
     velocity_time_s: float = 1.0  # initial 1 / angular frequency of the motion, s
     motion_damping: float = 0.5  # damping ratio of the complex pole pair (order 3)
     motion_order: int = 3  # 3, or 4 (one more order of low-frequency roll-off)
+    # 2: two stationary processes per ground axis, a slow and a fast band, each with its
+    # own learnt w0 and variance (docs/decoder.md; the stable-gyro presets); 1: one
+    motion_bands: int = 1
+    slow_band_ratio: float = 1.0  # initial 1 / w0 of the slow band / velocity_time_s
     adapt_time_s: float = 30.0  # both learned online with this time constant (0: fixed)
     velocity_time_bounds: tuple[float, float] = (0.02, 30.0)
     velocity_std_floor_m_s: float = 0.02
@@ -134,6 +144,11 @@ class AttitudeConfig:
     # (weighted to the slow terms of a broad-band motion) instead of std(velocity) /
     # std(acceleration)
     motion_time_from_displacement: bool = False
+    # start-up: the gravity condition's noise is inflated by warm_gain x the motion
+    # model's own variance, fading linearly over warm_time_s (0: off), while the model
+    # is still at its initial guess
+    warm_time_s: float = 0.0
+    warm_gain: float = 1.0
     # start (the convention: at rest, identity orientation)
     initial_tilt_rad: float = 1e-5
     initial_yaw_rad: float = 1e-6
@@ -159,7 +174,7 @@ class AttitudeConfig:
         base = dict(gyro_range_dps=2000.0, gyro_noise_dps=0.1, gyro_bias_dps=5.0,
                     gyro_bias_walk_dps=3e-4, imu_bandwidth_hz=20.0, imu_filter_order=2,
                     gyro_rel_error=0.002, motion_time_from_displacement=True,
-                    mag_noise_rad=0.014)
+                    mag_noise_rad=0.014, **STABLE_GYRO_MOTION)
         base.update(changes)
         return cls(**base)  # type: ignore[arg-type]
 
@@ -169,8 +184,8 @@ class AttitudeConfig:
         bias (imu.sim.ImuErrorModel.table3_dph, correlation time 100 s assumed): the filter
         is told the short-term growth of that bias, sqrt(2 / 100 s) of its std, 3.8e-4
         deg/s per sqrt(s), and, the gyro being stable, the two settings of `wt901`."""
-        base = dict(gyro_bias_walk_dps=3.817e-4, gyro_rel_error=0.002,
-                    motion_time_from_displacement=True)
+        base: dict[str, Any] = dict(gyro_bias_walk_dps=3.817e-4, gyro_rel_error=0.002,
+                                    motion_time_from_displacement=True, **STABLE_GYRO_MOTION)
         base.update(changes)
         return cls(**base)  # type: ignore[arg-type]
 
@@ -198,6 +213,10 @@ class AttitudeConfig:
             raise ValueError(f"motion_damping must be < 1, got {self.motion_damping}")
         if self.motion_order not in (3, 4):
             raise ValueError(f"motion_order must be 3 or 4, got {self.motion_order!r}")
+        if self.motion_bands not in (1, 2):
+            raise ValueError(f"motion_bands must be 1 or 2, got {self.motion_bands!r}")
+        if not self.slow_band_ratio > 0:
+            raise ValueError(f"slow_band_ratio must be > 0, got {self.slow_band_ratio!r}")
         if self.imu_filter_order < 0:
             raise ValueError(f"imu_filter_order must be >= 0, got {self.imu_filter_order}")
 
@@ -233,6 +252,9 @@ class AttitudeConfig:
         c[fk.C_NO_YAW] = 0.0 if self.velocity_updates_yaw else 1.0
         c[fk.C_TAU_FROM_Y] = 1.0 if self.motion_time_from_displacement else 0.0
         c[fk.C_ORDER] = self.motion_order
+        c[fk.C_BANDS] = self.motion_bands
+        c[fk.C_WARM] = self.warm_time_s
+        c[fk.C_WARM_GAIN] = self.warm_gain
         return c
 
 
@@ -301,28 +323,43 @@ class FusedIntegrator(Magnus4Integrator):
         self.p[fk.BA:fk.BA + 3, fk.BA:fk.BA + 3] = np.eye(3) * cfg.alpha_bias_rad_s2**2
         self.p[fk.BG:fk.BG + 3, fk.BG:fk.BG + 3] = np.eye(3) * (cfg.gyro_bias_dps * DEG)**2
         sv2 = cfg.velocity_std_m_s**2
-        # The motion (w, z, y, u) per axis from its stationary covariance (as in
+        tau1 = cfg.velocity_time_s
+        two = cfg.motion_bands == 2
+        tau2 = tau1 * cfg.slow_band_ratio
+        sv2_1 = 0.5 * sv2 if two else sv2  # the initial variance split over the bands
+        # The motion (w, z, y, u per band) per axis from its stationary covariance (as in
         # decoder.fused_kernel._update); at rest at the start, so the mean velocity is
-        # c = -u(0) and the mean path -y(0) (plus a little independent uncertainty).
-        sig = np.zeros((4, 4))
-        fk._motion_model(1.0 / cfg.velocity_time_s, cfg.motion_damping, sv2,
-                         cfg.motion_order == 4, sig)
+        # c = -(u(0) + u2(0)) and the mean path -(y(0) + y2(0)) (plus a little
+        # independent uncertainty).
+        sig = np.zeros((8, 8))
+        fk._motion_model(1.0 / tau1, cfg.motion_damping, sv2_1, cfg.motion_order == 4,
+                         sig[:4, :4])
+        if two:
+            fk._motion_model(1.0 / tau2, cfg.motion_damping, sv2_1, False, sig[4:, 4:])
         for i in range(3):
-            idx = [fk.VW + i, fk.VZ + i, fk.VY + i, fk.VU + i, fk.VC + i, fk.PC + i]
-            j = np.zeros((6, 4))
-            j[0, 0] = j[1, 1] = j[2, 2] = j[3, 3] = 1.0
-            j[4, 3] = -1.0  # c = -u(0)
-            j[5, 2] = -1.0  # mean path = -y(0)
+            idx = [fk.VW + i, fk.VZ + i, fk.VY + i, fk.VU + i,
+                   fk.VZ2 + i, fk.VY2 + i, fk.VU2 + i, fk.VC + i, fk.PC + i]
+            j = np.zeros((9, 8))
+            for k in range(4):
+                j[k, k] = 1.0
+            j[4, 5] = j[5, 6] = j[6, 7] = 1.0  # band 2 has no w
+            j[7, 3] = j[7, 7] = -1.0  # c = -u(0) - u2(0)
+            j[8, 2] = j[8, 6] = -1.0  # mean path = -y(0) - y2(0)
             blk = j @ sig @ j.T
-            blk[4, 4] += 1e-3 * sv2
-            blk[5, 5] += 1e-3 * sig[2, 2]
+            blk[7, 7] += 1e-3 * sv2
+            blk[8, 8] += 1e-3 * (sig[2, 2] + sig[6, 6])
             self.p[np.ix_(idx, idx)] = blk
         self.s = np.zeros(fk.N_STATE)
-        self.s[fk.S_SU2:fk.S_SU2 + 3] = sv2
-        self.s[fk.S_TAU:fk.S_TAU + 3] = cfg.velocity_time_s
+        self.s[fk.S_SU2:fk.S_SU2 + 3] = sv2_1
+        self.s[fk.S_TAU:fk.S_TAU + 3] = tau1
         self.s[fk.S_SV2:fk.S_SV2 + 3] = sv2
-        self.s[fk.S_SA2:fk.S_SA2 + 3] = sv2 / cfg.velocity_time_s**2
-        self.s[fk.S_SY2:fk.S_SY2 + 3] = sv2 * cfg.velocity_time_s**2
+        self.s[fk.S_SA2:fk.S_SA2 + 3] = sv2_1 / tau1**2 + (sv2_1 / tau2**2 if two else 0.0)
+        self.s[fk.S_SY2:fk.S_SY2 + 3] = sv2_1 * tau1**2 + (sv2_1 * tau2**2 if two else 0.0)
+        if two:
+            self.s[fk.S_SU22:fk.S_SU22 + 3] = sv2_1
+            self.s[fk.S_TAU2:fk.S_TAU2 + 3] = tau2
+            self.s[fk.S_SVLO:fk.S_SVLO + 3] = sv2_1
+            self.s[fk.S_SVHI:fk.S_SVHI + 3] = sv2_1
         self.s[fk.S_SF2] = -1.0
         self.s[fk.S_LAST_T] = -math.inf
         self.s[fk.S_SIG] = tilt * math.sqrt(2.0)

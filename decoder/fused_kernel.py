@@ -32,7 +32,11 @@ from decoder.kernel import magnus4_block
 # With motion_order 4, w (the integral of z) too: displacement y = w'', one more order
 # of roll-off below the motion's frequency (a constant, unused state with order 3).
 TH, OM, BA, BG, DV, VC, VU, VY, DP, PC, VZ, VW = 0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 33
-N_ERR = 36
+# The second motion band (motion_bands 2): another stationary 3rd-order process per axis
+# (z2, y2 = z2', u2 = z2''), the slow band; the first is then the fast band. The ground
+# velocity about the mean is u + u2, the displacement y + y2.
+VZ2, VY2, VU2 = 36, 39, 42
+N_ERR = 45
 
 YAW_SIGMA_MAX = math.pi / math.sqrt(3.0)  # rad: the std of a yaw uniform on the circle
 
@@ -71,7 +75,19 @@ S_OSC_F = 76  # (48) cached F per axis (4 x 4: w, z, y, u)
 S_OSC_Q = 124  # (48) cached Q per axis
 S_W = 172  # (3) integral of z (motion_order 4)
 S_MREFV = 175  # yaw variance of the learned magnetic reference (-1: not learned yet)
-N_STATE = 176
+S_U2 = 176  # (3) slow-band velocity estimate (motion_bands 2)
+S_Y2 = 179  # (3) slow-band displacement
+S_Z2 = 182  # (3) slow-band integral of the displacement
+S_TAU2 = 185  # (3) slow-band 1 / w0
+S_SU22 = 188  # (3) slow-band velocity variance
+S_VLO = 191  # (3) v - c low-passed at the band crossover (the slow band's velocity)
+S_SVLO = 194  # (3) EMA of S_VLO^2
+S_SVHI = 197  # (3) EMA of (v - c - S_VLO)^2
+S_OSC2_KEY = 200  # (7) as S_OSC_KEY, slow band
+S_OSC2_F = 207  # (48)
+S_OSC2_Q = 255  # (48)
+S_T = 303  # s of stream time filtered (the start-up inflation of the gravity condition)
+N_STATE = 304
 
 # Accumulators since the last update `acc`.
 A_INT = 0  # (9) integral of R dt
@@ -123,7 +139,10 @@ C_NO_YAW = 27  # 1: velocity/position conditions leave yaw alone
 C_TAU_FROM_Y = 28  # 1: motion time from displacement/velocity, 0: velocity/acceleration
 C_ORDER = 29  # 3 or 4: order of the motion model
 C_MAG_LEARN_MAX = 30  # most samples averaged for the magnetic reference
-N_CFG = 31
+C_BANDS = 31  # 1 or 2 motion bands per ground axis
+C_WARM = 32  # s: start-up time over which the gravity condition's noise is inflated
+C_WARM_GAIN = 33  # inflation at the start, in units of the model's own variance
+N_CFG = 34
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -322,6 +341,15 @@ def _expm_companion(c, order4, t, out):  # type: ignore[no-untyped-def]  # pragm
     out[:, :] = res
 
 
+@_jit_inline
+def _band_idx(b, i, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """Error-state indices of (w, z, y, u) of band b, axis i (-1: no such state)."""
+    if b == 0:
+        out[0], out[1], out[2], out[3] = VW + i, VZ + i, VY + i, VU + i
+    else:
+        out[0], out[1], out[2], out[3] = -1, VZ2 + i, VY2 + i, VU2 + i
+
+
 @_jit
 def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[no-untyped-def]  # pragma: no cover
     """Covariance propagation over the accumulated samples, measurement updates,
@@ -342,6 +370,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     q_a = sf2 * cfg[C_ALPHA_W2] * h  # rad^2/s^3: white alpha noise PSD
     q_f = sf2 * cfg[C_FORCE_W2] * h  # m^2/s^3: white specific-force noise PSD
     # -- motion model adaptation (per ground axis)
+    two = cfg[C_BANDS] > 1.5
     if cfg[C_ADAPT_TIME] > 0.0:
         beta = min(T / cfg[C_ADAPT_TIME], 1.0)
         for i in range(3):
@@ -351,11 +380,44 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
             dy = s[S_P + i] - s[S_PC + i]
             s[S_SY2 + i] += beta * (dy * dy - s[S_SY2 + i])
             su2 = max(s[S_SV2 + i], cfg[C_SU_MIN] ** 2)
-            s[S_SU2 + i] = su2
-            if cfg[C_TAU_FROM_Y] > 0.0:  # displacement / velocity: weighted to the slow terms
-                tau = math.sqrt(s[S_SY2 + i] / su2)
-            else:  # velocity / acceleration
-                tau = math.sqrt(su2 / max(s[S_SA2 + i], 1e-12))
+            sa2 = max(s[S_SA2 + i], 1e-12)
+            if two:
+                # Split v - c at the crossover w_c = sqrt(w_y w_a) of the two moment
+                # frequencies (w_y = std v / std y weighs the slow terms, w_a = std a /
+                # std v the fast ones) with a first-order low-pass: the slow band gets
+                # the low-passed velocity's variance and w0 = std v_lo / std y, the fast
+                # band the rest and w0 = std a / std v_hi.
+                wy = math.sqrt(su2 / max(s[S_SY2 + i], 1e-12))
+                wa = math.sqrt(sa2 / su2)
+                wc = math.sqrt(wy * wa)
+                bl = 1.0 - math.exp(-wc * T)
+                s[S_VLO + i] += bl * (dv - s[S_VLO + i])
+                vlo = s[S_VLO + i]
+                vhi = dv - vlo
+                s[S_SVLO + i] += beta * (vlo * vlo - s[S_SVLO + i])
+                s[S_SVHI + i] += beta * (vhi * vhi - s[S_SVHI + i])
+                # The split runs at the update rate: a crossover near its Nyquist
+                # frequency (the paper's 5 Hz at 20 Hz updates) is aliased, so the slow
+                # band fades out between wc T = 0.5 and 1 (one band, as motion_bands 1).
+                frac = min(max(2.0 - 2.0 * wc * T, 0.0), 1.0)
+                floor2 = 0.5 * cfg[C_SU_MIN] ** 2
+                slo = max(frac * s[S_SVLO + i], floor2)
+                shi = max(s[S_SVHI + i] + (1.0 - frac) * s[S_SVLO + i], floor2)
+                s[S_SU22 + i] = slo
+                s[S_SU2 + i] = shi
+                tau2 = math.sqrt(max(s[S_SY2 + i], 1e-12) / max(s[S_SVLO + i], floor2))
+                tau = frac * math.sqrt(shi / sa2)
+                if frac < 1.0:  # the single band's rule for what is not split
+                    one = math.sqrt(s[S_SY2 + i] / su2) if cfg[C_TAU_FROM_Y] > 0.0 \
+                        else math.sqrt(su2 / sa2)
+                    tau += (1.0 - frac) * one
+                s[S_TAU2 + i] = min(max(tau2, cfg[C_TAU_MIN]), cfg[C_TAU_MAX])
+            else:
+                s[S_SU2 + i] = su2
+                if cfg[C_TAU_FROM_Y] > 0.0:  # displacement / velocity: the slow terms
+                    tau = math.sqrt(s[S_SY2 + i] / su2)
+                else:  # velocity / acceleration
+                    tau = math.sqrt(su2 / sa2)
             s[S_TAU + i] = min(max(tau, cfg[C_TAU_MIN]), cfg[C_TAU_MAX])
     # -- transition
     n = N_ERR
@@ -379,47 +441,61 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     # with var(u) = sigma_u^2 in closed form; Q = S - F S F^T (exact for a stationary
     # process), F = expm(A T) by scaling and squaring.
     zeta = cfg[C_ZETA]
-    osc = np.empty((3, 4, 4))  # per axis: F of (w, z, y, u)
-    qm = np.empty((3, 4, 4))  # per axis: Q
+    nb = 2 if two else 1
+    osc = np.empty((2, 3, 4, 4))  # per band and axis: F of (w, z, y, u)
+    qm = np.empty((2, 3, 4, 4))  # per band and axis: Q
     sig = np.empty((4, 4))
     order4 = cfg[C_ORDER] > 3.5
-    for i in range(3):
-        # F and Q are recomputed only when the learnt motion (or T) moved by 1e-3 relative
-        # since the last time (the adaptation is slow; an expm per axis per update is not)
-        key_ok = abs(s[S_OSC_KEY + 6] - T) <= 1e-12 * T
-        for e in (0, 3):
-            ref = s[S_OSC_KEY + e + i]
-            cur = s[S_TAU + i] if e == 0 else s[S_SU2 + i]
-            if not abs(cur - ref) <= 1e-3 * abs(ref):
-                key_ok = False
-        if key_ok:
+    comp = np.zeros(4)
+    for b in range(nb):
+        o4 = order4 and b == 0  # the slow band is always of order 3
+        k_key = S_OSC_KEY if b == 0 else S_OSC2_KEY
+        k_f = S_OSC_F if b == 0 else S_OSC2_F
+        k_q = S_OSC_Q if b == 0 else S_OSC2_Q
+        k_tau = S_TAU if b == 0 else S_TAU2
+        k_su2 = S_SU2 if b == 0 else S_SU22
+        for i in range(3):
+            # F and Q are recomputed only when the learnt motion (or T) moved by 1e-3
+            # relative since the last time (the adaptation is slow; an expm per axis per
+            # update is not)
+            key_ok = abs(s[k_key + 6] - T) <= 1e-12 * T
+            for e in (0, 3):
+                ref = s[k_key + e + i]
+                cur = s[k_tau + i] if e == 0 else s[k_su2 + i]
+                if not abs(cur - ref) <= 1e-3 * abs(ref):
+                    key_ok = False
+            if key_ok:
+                for r_ in range(4):
+                    for c_ in range(4):
+                        osc[b, i, r_, c_] = s[k_f + 16 * i + 4 * r_ + c_]
+                        qm[b, i, r_, c_] = s[k_q + 16 * i + 4 * r_ + c_]
+                continue
+            _motion_model(1.0 / s[k_tau + i], zeta, s[k_su2 + i], o4, sig)
+            _companion(1.0 / s[k_tau + i], zeta, o4, comp)
+            _expm_companion(comp, o4, T, osc[b, i])
+            fo = osc[b, i]
+            fs_ = fo @ sig
             for r_ in range(4):
                 for c_ in range(4):
-                    osc[i, r_, c_] = s[S_OSC_F + 16 * i + 4 * r_ + c_]
-                    qm[i, r_, c_] = s[S_OSC_Q + 16 * i + 4 * r_ + c_]
-            continue
-        _motion_model(1.0 / s[S_TAU + i], zeta, s[S_SU2 + i], order4, sig)
-        comp = np.zeros(4)
-        _companion(1.0 / s[S_TAU + i], zeta, order4, comp)
-        _expm_companion(comp, order4, T, osc[i])
-        fo = osc[i]
-        fs_ = fo @ sig
-        for r_ in range(4):
-            for c_ in range(4):
-                acc_q = sig[r_, c_]
-                for k_ in range(4):
-                    acc_q -= fs_[r_, k_] * fo[c_, k_]
-                qm[i, r_, c_] = acc_q
-                s[S_OSC_F + 16 * i + 4 * r_ + c_] = fo[r_, c_]
-                s[S_OSC_Q + 16 * i + 4 * r_ + c_] = acc_q
-        s[S_OSC_KEY + i] = s[S_TAU + i]
-        s[S_OSC_KEY + 3 + i] = s[S_SU2 + i]
-        s[S_OSC_KEY + 6] = T
-    for i in range(3):
-        idx4 = (VW + i, VZ + i, VY + i, VU + i)
-        for r_ in range(4):
-            for c_ in range(4):
-                f[idx4[r_], idx4[c_]] = osc[i, r_, c_]
+                    acc_q = sig[r_, c_]
+                    for k_ in range(4):
+                        acc_q -= fs_[r_, k_] * fo[c_, k_]
+                    qm[b, i, r_, c_] = acc_q
+                    s[k_f + 16 * i + 4 * r_ + c_] = fo[r_, c_]
+                    s[k_q + 16 * i + 4 * r_ + c_] = acc_q
+            s[k_key + i] = s[k_tau + i]
+            s[k_key + 3 + i] = s[k_su2 + i]
+            s[k_key + 6] = T
+    idx4 = np.empty(4, dtype=np.int64)
+    for b in range(nb):
+        for i in range(3):
+            _band_idx(b, i, idx4)
+            for r_ in range(4):
+                if idx4[r_] < 0:
+                    continue
+                for c_ in range(4):
+                    if idx4[c_] >= 0:
+                        f[idx4[r_], idx4[c_]] = osc[b, i, r_, c_]
     # P = F P F^T (F is identity but for a few blocks: rows with off-diagonal terms are
     # TH, OM, DV, VU; a plain product is simplest and cheap at 21 states)
     # Active states: the gyro bias has no covariance with anything before the first gyro
@@ -429,7 +505,8 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     na = 0
     gyro_on = s[S_GYRO] > 0.0 or acc[A_GN] > 0
     for i in range(n):
-        if (BG <= i < BG + 3 and not gyro_on) or (VW <= i < VW + 3 and not order4):
+        if (BG <= i < BG + 3 and not gyro_on) or (VW <= i < VW + 3 and not order4) \
+                or (VZ2 <= i < VU2 + 3 and not two):
             continue
         act[na] = i
         na += 1
@@ -475,16 +552,27 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         p[VC + i, VC + i] += cfg[C_VC_WALK] * T
         p[PC + i, PC + i] += cfg[C_PC_WALK] * T
         s[S_PC + i] += T * s[S_C + i]
-        fo = osc[i]
-        idx4 = (VW + i, VZ + i, VY + i, VU + i)
-        for r_ in range(4):
-            for c_ in range(4):
-                p[idx4[r_], idx4[c_]] += qm[i, r_, c_]
-        ww, zz, yy, uu = s[S_W + i], s[S_Z + i], s[S_Y + i], s[S_U + i]
-        s[S_W + i] = fo[0, 0] * ww + fo[0, 1] * zz + fo[0, 2] * yy + fo[0, 3] * uu
-        s[S_Z + i] = fo[1, 0] * ww + fo[1, 1] * zz + fo[1, 2] * yy + fo[1, 3] * uu
-        s[S_Y + i] = fo[2, 0] * ww + fo[2, 1] * zz + fo[2, 2] * yy + fo[2, 3] * uu
-        s[S_U + i] = fo[3, 0] * ww + fo[3, 1] * zz + fo[3, 2] * yy + fo[3, 3] * uu
+        for b in range(nb):
+            fo = osc[b, i]
+            _band_idx(b, i, idx4)
+            for r_ in range(4):
+                if idx4[r_] < 0:
+                    continue
+                for c_ in range(4):
+                    if idx4[c_] >= 0:
+                        p[idx4[r_], idx4[c_]] += qm[b, i, r_, c_]
+            if b == 0:
+                ww, zz, yy, uu = s[S_W + i], s[S_Z + i], s[S_Y + i], s[S_U + i]
+            else:
+                ww, zz, yy, uu = 0.0, s[S_Z2 + i], s[S_Y2 + i], s[S_U2 + i]
+            nw_ = fo[0, 0] * ww + fo[0, 1] * zz + fo[0, 2] * yy + fo[0, 3] * uu
+            nz_ = fo[1, 0] * ww + fo[1, 1] * zz + fo[1, 2] * yy + fo[1, 3] * uu
+            ny_ = fo[2, 0] * ww + fo[2, 1] * zz + fo[2, 2] * yy + fo[2, 3] * uu
+            nu_ = fo[3, 0] * ww + fo[3, 1] * zz + fo[3, 2] * yy + fo[3, 3] * uu
+            if b == 0:
+                s[S_W + i], s[S_Z + i], s[S_Y + i], s[S_U + i] = nw_, nz_, ny_, nu_
+            else:
+                s[S_Z2 + i], s[S_Y2 + i], s[S_U2 + i] = nz_, ny_, nu_
     # -- measurements (sequential scalar updates on the error state dx)
     r_last = np.empty(9)
     _rot(chain, r_last)
@@ -493,29 +581,46 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         bv[i] = r_last[i] * gu[0] + r_last[3 + i] * gu[1] + r_last[6 + i] * gu[2]
     dx = np.zeros(n)
     ones = np.ones(n)
-    idx = np.empty(3, dtype=np.int64)
-    val = np.ones(3)
-    for i in range(3):  # velocity: v_est = c + u + dv
-        idx[0], idx[1], idx[2] = DV + i, VC + i, VU + i
-        val[0], val[1], val[2] = 1.0, 1.0, 1.0
-        nu = s[S_V + i] - s[S_C + i] - s[S_U + i] - (dx[DV + i] + dx[VC + i] + dx[VU + i])
-        sv = (p[DV + i, DV + i] + p[VC + i, VC + i] + p[VU + i, VU + i]
-              + 2.0 * (p[DV + i, VC + i] + p[DV + i, VU + i] + p[VC + i, VU + i]))
-        if nu * nu > cfg[C_GATE2] * (sv + cfg[C_VEL_VAR]):
+    idx = np.empty(4, dtype=np.int64)
+    val = np.ones(4)
+    nh = 4 if two else 3
+    # Start-up: while the motion model is still at its initial guess (the adaptation has
+    # seen little of the motion), the gravity condition's error is the model's misfit,
+    # not the white noise: its noise is inflated by warm_gain x the model's own variance,
+    # fading linearly over C_WARM s (docs/decoder.md, "Start transient").
+    s[S_T] += T
+    warm = 0.0
+    if cfg[C_WARM] > 0.0 and s[S_T] < cfg[C_WARM]:
+        warm = cfg[C_WARM_GAIN] * (1.0 - s[S_T] / cfg[C_WARM])
+    for i in range(3):  # velocity: v_est = c + u (+ u2) + dv
+        idx[0], idx[1], idx[2], idx[3] = DV + i, VC + i, VU + i, VU2 + i
+        innov = s[S_V + i] - s[S_C + i] - s[S_U + i] - (s[S_U2 + i] if two else 0.0)
+        r_v = cfg[C_VEL_VAR] + warm * (s[S_SU2 + i] + (s[S_SU22 + i] if two else 0.0))
+        nu = innov
+        sv = 0.0
+        for a_ in range(nh):
+            nu -= dx[idx[a_]]
+            for b_ in range(nh):
+                sv += p[idx[a_], idx[b_]]
+        if nu * nu > cfg[C_GATE2] * (sv + r_v):
             # a manoeuvre (the mean velocity changed): let the mean take it, not the tilt
             p[VC + i, VC + i] += nu * nu
-        _scalar_update(p, dx, idx, val, 3, s[S_V + i] - s[S_C + i] - s[S_U + i],
-                       cfg[C_VEL_VAR], ones, cfg[C_NO_YAW] > 0.0, gu, bv, act, na)
-    for i in range(3):  # position: p_est = mean path + displacement + dp
-        idx[0], idx[1], idx[2] = DP + i, PC + i, VY + i
-        val[0], val[1], val[2] = 1.0, 1.0, 1.0
-        nu = s[S_P + i] - s[S_PC + i] - s[S_Y + i] - (dx[DP + i] + dx[PC + i] + dx[VY + i])
-        sv = (p[DP + i, DP + i] + p[PC + i, PC + i] + p[VY + i, VY + i]
-              + 2.0 * (p[DP + i, PC + i] + p[DP + i, VY + i] + p[PC + i, VY + i]))
-        if nu * nu > cfg[C_GATE2] * (sv + cfg[C_POS_VAR]):
+        _scalar_update(p, dx, idx, val, nh, innov, r_v, ones, cfg[C_NO_YAW] > 0.0, gu, bv,
+                       act, na)
+    for i in range(3):  # position: p_est = mean path + displacement (+ y2) + dp
+        idx[0], idx[1], idx[2], idx[3] = DP + i, PC + i, VY + i, VY2 + i
+        innov = s[S_P + i] - s[S_PC + i] - s[S_Y + i] - (s[S_Y2 + i] if two else 0.0)
+        r_p = cfg[C_POS_VAR] + warm * (s[S_SY2 + i] if s[S_SY2 + i] > 0.0 else 0.0)
+        nu = innov
+        sv = 0.0
+        for a_ in range(nh):
+            nu -= dx[idx[a_]]
+            for b_ in range(nh):
+                sv += p[idx[a_], idx[b_]]
+        if nu * nu > cfg[C_GATE2] * (sv + r_p):
             p[PC + i, PC + i] += nu * nu
-        _scalar_update(p, dx, idx, val, 3, s[S_P + i] - s[S_PC + i] - s[S_Y + i],
-                       cfg[C_POS_VAR], ones, cfg[C_NO_YAW] > 0.0, gu, bv, act, na)
+        _scalar_update(p, dx, idx, val, nh, innov, r_p, ones, cfg[C_NO_YAW] > 0.0, gu, bv,
+                       act, na)
     if acc[A_GN] > 0:  # gyro: mean(gyro - LP(omega_est)) = d_omega + b_g
         ng = acc[A_GN]
         ybar = acc[A_GY] / ng
@@ -580,6 +685,9 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         s[S_Y + i] += dx[VY + i]
         s[S_Z + i] += dx[VZ + i]
         s[S_W + i] += dx[VW + i]
+        s[S_U2 + i] += dx[VU2 + i]
+        s[S_Y2 + i] += dx[VY2 + i]
+        s[S_Z2 + i] += dx[VZ2 + i]
         s[S_P + i] -= dx[DP + i]
         s[S_PC + i] += dx[PC + i]
     # symmetrise
