@@ -170,24 +170,25 @@ class AttitudeConfig:
         gravity condition is needed only at low frequency, where the slowest motion
         terms (a wave buoy's 0.05 Hz) must not be read as tilt (600 s, both changes:
         wave-buoy tilt 0.13 -> 0.08 deg RMS over 300-600 s, vehicle 0.08 -> 0.04; with the
-        Table-3 gyro the second is worse, docs/decoder.md)."""
-        base = dict(gyro_range_dps=2000.0, gyro_noise_dps=0.1, gyro_bias_dps=5.0,
+        Table-3 gyro the second is worse, docs/decoder.md); and the two-band motion model
+        (STABLE_GYRO_MOTION)."""
+        base: dict[str, Any] = dict(gyro_range_dps=2000.0, gyro_noise_dps=0.1, gyro_bias_dps=5.0,
                     gyro_bias_walk_dps=3e-4, imu_bandwidth_hz=20.0, imu_filter_order=2,
                     gyro_rel_error=0.002, motion_time_from_displacement=True,
                     mag_noise_rad=0.014, **STABLE_GYRO_MOTION)
         base.update(changes)
-        return cls(**base)  # type: ignore[arg-type]
+        return cls(**base)
 
     @classmethod
     def table3_dph(cls, **changes: Any) -> AttitudeConfig:
         """The paper's Table-3 IMU with its zero instability read as 6 deg/h, a Gauss-Markov
         bias (imu.sim.ImuErrorModel.table3_dph, correlation time 100 s assumed): the filter
         is told the short-term growth of that bias, sqrt(2 / 100 s) of its std, 3.8e-4
-        deg/s per sqrt(s), and, the gyro being stable, the two settings of `wt901`."""
+        deg/s per sqrt(s), and, the gyro being stable, the stable-gyro settings of `wt901`."""
         base: dict[str, Any] = dict(gyro_bias_walk_dps=3.817e-4, gyro_rel_error=0.002,
                                     motion_time_from_displacement=True, **STABLE_GYRO_MOTION)
         base.update(changes)
-        return cls(**base)  # type: ignore[arg-type]
+        return cls(**base)
 
     @classmethod
     def for_imu(cls, imu_model: str, **changes: Any) -> AttitudeConfig:

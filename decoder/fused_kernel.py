@@ -654,7 +654,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         for i in range(3):
             val[i] = -gu[i] + d_r / hr2 * (s[S_MREF + i] - d_r * gu[i])
         _yaw_update(p, dx, idx, val, acc[A_MZ] / nm, cfg[C_MAG_VAR] / (hr2 * nm), mask,
-                    gu, bv)
+                    gu, bv, act, na)
     # -- injection
     th = np.empty(3)
     for i in range(3):
@@ -690,9 +690,11 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         s[S_Z2 + i] += dx[VZ2 + i]
         s[S_P + i] -= dx[DP + i]
         s[S_PC + i] += dx[PC + i]
-    # symmetrise
-    for i in range(n):
-        for j in range(i + 1, n):
+    # symmetrise (the active states: the others have no covariance)
+    for a_ in range(na):
+        i = act[a_]
+        for b_ in range(a_ + 1, na):
+            j = act[b_]
             v = 0.5 * (p[i, j] + p[j, i])
             p[i, j] = v
             p[j, i] = v
@@ -713,13 +715,15 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
 
 
 @_jit
-def _yaw_update(p, dx, idx, val, innov, r, mask, gu, bv):  # type: ignore[no-untyped-def]  # pragma: no cover
+def _yaw_update(p, dx, idx, val, innov, r, mask, gu, bv, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
     """Scalar yaw update whose gain is projected: attitude onto the vertical gu, rate and
     biases onto the body-frame vertical bv, nothing else (so a magnetic disturbance can
-    move yaw but not tilt). Joseph form (valid for any gain)."""
+    move yaw but not tilt). Joseph form (valid for any gain). Only the states act[:na]
+    are touched (the others have no covariance with the attitude: exact)."""
     n = p.shape[0]
     ph = np.zeros(n)
-    for i in range(n):
+    for a_ in range(na):
+        i = act[a_]
         a = 0.0
         for t in range(3):
             a += p[i, idx[t]] * val[t]
@@ -731,7 +735,8 @@ def _yaw_update(p, dx, idx, val, innov, r, mask, gu, bv):  # type: ignore[no-unt
     if not (sv > 0.0):
         return
     k = np.zeros(n)
-    for i in range(n):
+    for a_ in range(na):
+        i = act[a_]
         k[i] = ph[i] / sv * mask[i]
     for blk, axis in ((TH, gu), (OM, bv), (BA, bv), (BG, bv)):
         d = k[blk] * axis[0] + k[blk + 1] * axis[1] + k[blk + 2] * axis[2]
@@ -743,9 +748,11 @@ def _yaw_update(p, dx, idx, val, innov, r, mask, gu, bv):  # type: ignore[no-unt
     nu = innov - hdx
     for i in range(n):
         dx[i] += k[i] * nu
-    for i in range(n):
+    for a_ in range(na):
+        i = act[a_]
         ki, phi = k[i], ph[i]
-        for j in range(n):
+        for b_ in range(na):
+            j = act[b_]
             p[i, j] += -ki * ph[j] - phi * k[j] + sv * ki * k[j]
 
 

@@ -299,6 +299,10 @@ def test_state_snapshot_round_trip() -> None:
         second.set_state(out1.quat[-1], out1.body_rate[-1], attitude_state=state)
     with pytest.raises(ValueError, match="attitude state"):
         StreamDecoder(MODEL, RATE).set_state([0, 0, 0, 1], [0, 0, 0], attitude_state={"x": 1})
+    # a snapshot of the one-band filter (version 2, 36 error states) is refused by name
+    with pytest.raises(ValueError, match="attitude state version 2 not supported"):
+        StreamDecoder(MODEL, RATE).set_state(out1.quat[-1], out1.body_rate[-1],
+                                             attitude_state=dict(state, version=2))
 
 
 @pytest.mark.parametrize("name", ["wave-buoy", "vehicle"])
@@ -491,3 +495,45 @@ def test_the_filter_is_tuned_from_the_imu_model_the_config_names() -> None:
     with pytest.raises(ValueError, match="unknown IMU model 'bno055'"):
         AttitudeConfig.for_imu("bno055")
     assert from_dict({"decoder": {"imu_model": "table3-dph"}}).decoder.imu_model == "table3-dph"
+
+
+def test_two_motion_bands_are_the_stable_gyro_presets_and_validated() -> None:
+    # the wave buoy's 1 % target on its horizontal axes needs the slow and the fast
+    # band (600 s, BENCHMARKS.md); the default (Table-3 IMU, no IMU) keeps one band
+    assert AttitudeConfig().motion_bands == 1
+    for cfg in (AttitudeConfig.wt901(), AttitudeConfig.table3_dph()):
+        assert cfg.motion_bands == 2 and cfg.motion_damping == 0.3
+    assert AttitudeConfig.wt901(motion_bands=1).motion_bands == 1
+    with pytest.raises(ValueError, match="motion_bands"):
+        AttitudeConfig(motion_bands=3)
+    # two bands on the one-frequency paper motion with the WT901 (5 Hz: above what the
+    # split at the 20 Hz update rate resolves; the slow band fades out) keep its tilt
+    m, f = NOISY60
+    sub = Motion(*(getattr(m, k)[::5] for k in ("t", "acc", "eps", "quat", "body_rate")))
+    out = ImuSimulator(200.0, ImuErrorModel.wt901(), seed=1).apply(sub)
+    imu = ImuInput(out.t, out.gyro, out.acc, out.mag)
+    late = slice(40_000, None)
+    tilt = []
+    for bands in (1, 2):
+        r = decoder.decode(MODEL, f, RATE, imu=imu,
+                           attitude_config=AttitudeConfig.wt901(motion_bands=bands))
+        tilt.append(math.sqrt(float(np.mean(_errors(r.quat, m.quat)[0][late] ** 2))))
+    assert tilt[1] < 1.3 * tilt[0], np.degrees(tilt)
+
+
+def test_start_up_inflation_widens_the_early_sigma_and_fades() -> None:
+    # warm_time_s: while the motion model is unlearnt, the gravity condition's noise is
+    # inflated (the tilt sigma is larger at the start), and from warm_time_s on the
+    # filter is the usual one again (the sigma returns toward the default's)
+    f = SPLIT[1]
+    base = decoder.decode(MODEL, f, RATE)
+    warm = decoder.decode(MODEL, f, RATE,
+                          attitude_config=AttitudeConfig(warm_time_s=15.0, warm_gain=1000.0))
+
+    def ratio(lo: int, hi: int) -> float:
+        sl = slice(lo * 1000, hi * 1000)
+        return float(np.median(warm.attitude_sigma[sl, 0]) / np.median(base.attitude_sigma[sl, 0]))
+
+    early, end = ratio(8, 12), ratio(18, 20)
+    assert early > 1.8, early  # measured 2.2
+    assert end < 0.75 * early, (early, end)  # measured 1.36: fading back
