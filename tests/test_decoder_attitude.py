@@ -155,6 +155,9 @@ def test_fused_does_not_drift_on_noise_free_forces_over_40_s() -> None:
         m, f = _case(name, 40.0, noise=0.0)
         r = decoder.decode(MODEL, f, RATE)
         assert error_percent(r.acc, m.acc) <= bound, name
+        # the two-band motion model of the stable-gyro presets (measured 0.0045 / 0.017 %)
+        r2 = decoder.decode(MODEL, f, RATE, attitude_config=AttitudeConfig.wt901())
+        assert error_percent(r2.acc, m.acc) <= 2 * bound, (name, "two bands")
         if name == "paper-table1":
             withimu = decoder.decode(MODEL, f, RATE, imu=_imu(m))
             assert error_percent(withimu.acc, m.acc) <= 0.1
