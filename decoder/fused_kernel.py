@@ -342,6 +342,36 @@ def _expm_companion(c, order4, t, out):  # type: ignore[no-untyped-def]  # pragm
 
 
 @_jit_inline
+def _put_block(m, idx4, blk, add):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """m[idx4, idx4] = blk (or += with add), skipping indices < 0 (no such state)."""
+    for r_ in range(4):
+        if idx4[r_] < 0:
+            continue
+        for c_ in range(4):
+            if idx4[c_] >= 0:
+                if add:
+                    m[idx4[r_], idx4[c_]] += blk[r_, c_]
+                else:
+                    m[idx4[r_], idx4[c_]] = blk[r_, c_]
+
+
+@_jit
+def _gated_update(p, dx, idx, val, nh, innov, r, mean_i, gate2, ones, no_yaw, gu, bv, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """A velocity or position condition (h = ones on idx[:nh]): an innovation beyond the
+    gate is a manoeuvre, which the mean state mean_i takes (its variance grows by the
+    innovation squared), not the tilt; then the scalar update."""
+    nu = innov
+    sv = 0.0
+    for a_ in range(nh):
+        nu -= dx[idx[a_]]
+        for b_ in range(nh):
+            sv += p[idx[a_], idx[b_]]
+    if nu * nu > gate2 * (sv + r):
+        p[mean_i, mean_i] += nu * nu
+    _scalar_update(p, dx, idx, val, nh, innov, r, ones, no_yaw, gu, bv, act, na)
+
+
+@_jit_inline
 def _band_idx(b, i, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
     """Error-state indices of (w, z, y, u) of band b, axis i (-1: no such state)."""
     if b == 0:
@@ -490,12 +520,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     for b in range(nb):
         for i in range(3):
             _band_idx(b, i, idx4)
-            for r_ in range(4):
-                if idx4[r_] < 0:
-                    continue
-                for c_ in range(4):
-                    if idx4[c_] >= 0:
-                        f[idx4[r_], idx4[c_]] = osc[b, i, r_, c_]
+            _put_block(f, idx4, osc[b, i], False)
     # P = F P F^T (F is identity but for a few blocks: rows with off-diagonal terms are
     # TH, OM, DV, VU; a plain product is simplest and cheap at 21 states)
     # Active states: the gyro bias has no covariance with anything before the first gyro
@@ -555,12 +580,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         for b in range(nb):
             fo = osc[b, i]
             _band_idx(b, i, idx4)
-            for r_ in range(4):
-                if idx4[r_] < 0:
-                    continue
-                for c_ in range(4):
-                    if idx4[c_] >= 0:
-                        p[idx4[r_], idx4[c_]] += qm[b, i, r_, c_]
+            _put_block(p, idx4, qm[b, i], True)
             if b == 0:
                 ww, zz, yy, uu = s[S_W + i], s[S_Z + i], s[S_Y + i], s[S_U + i]
             else:
@@ -592,35 +612,19 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     warm = 0.0
     if cfg[C_WARM] > 0.0 and s[S_T] < cfg[C_WARM]:
         warm = cfg[C_WARM_GAIN] * (1.0 - s[S_T] / cfg[C_WARM])
+    no_yaw = cfg[C_NO_YAW] > 0.0
     for i in range(3):  # velocity: v_est = c + u (+ u2) + dv
         idx[0], idx[1], idx[2], idx[3] = DV + i, VC + i, VU + i, VU2 + i
         innov = s[S_V + i] - s[S_C + i] - s[S_U + i] - (s[S_U2 + i] if two else 0.0)
         r_v = cfg[C_VEL_VAR] + warm * (s[S_SU2 + i] + (s[S_SU22 + i] if two else 0.0))
-        nu = innov
-        sv = 0.0
-        for a_ in range(nh):
-            nu -= dx[idx[a_]]
-            for b_ in range(nh):
-                sv += p[idx[a_], idx[b_]]
-        if nu * nu > cfg[C_GATE2] * (sv + r_v):
-            # a manoeuvre (the mean velocity changed): let the mean take it, not the tilt
-            p[VC + i, VC + i] += nu * nu
-        _scalar_update(p, dx, idx, val, nh, innov, r_v, ones, cfg[C_NO_YAW] > 0.0, gu, bv,
-                       act, na)
+        _gated_update(p, dx, idx, val, nh, innov, r_v, VC + i, cfg[C_GATE2], ones, no_yaw,
+                      gu, bv, act, na)
     for i in range(3):  # position: p_est = mean path + displacement (+ y2) + dp
         idx[0], idx[1], idx[2], idx[3] = DP + i, PC + i, VY + i, VY2 + i
         innov = s[S_P + i] - s[S_PC + i] - s[S_Y + i] - (s[S_Y2 + i] if two else 0.0)
         r_p = cfg[C_POS_VAR] + warm * (s[S_SY2 + i] if s[S_SY2 + i] > 0.0 else 0.0)
-        nu = innov
-        sv = 0.0
-        for a_ in range(nh):
-            nu -= dx[idx[a_]]
-            for b_ in range(nh):
-                sv += p[idx[a_], idx[b_]]
-        if nu * nu > cfg[C_GATE2] * (sv + r_p):
-            p[PC + i, PC + i] += nu * nu
-        _scalar_update(p, dx, idx, val, nh, innov, r_p, ones, cfg[C_NO_YAW] > 0.0, gu, bv,
-                       act, na)
+        _gated_update(p, dx, idx, val, nh, innov, r_p, PC + i, cfg[C_GATE2], ones, no_yaw,
+                      gu, bv, act, na)
     if acc[A_GN] > 0:  # gyro: mean(gyro - LP(omega_est)) = d_omega + b_g
         ng = acc[A_GN]
         ybar = acc[A_GY] / ng
