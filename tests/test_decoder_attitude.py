@@ -451,6 +451,22 @@ def test_fused_with_wt901_config_is_split_invariant() -> None:
         assert np.abs(a - b).max() <= 1e-9 * max(1.0, float(np.abs(b).max())), name
     snap = json.loads(json.dumps(dec.attitude_state()))  # JSON-clean with this config
     assert snap["config"]["motion_time_from_displacement"] is True
+    assert snap["config"]["motion_bands"] == 2
+    # the two-band state continues through a snapshot as the one-band one does
+    k = 4000
+    first = StreamDecoder(MODEL, RATE, attitude_config=cfg)
+    sel = out.t * RATE < k
+    out1 = first.push(f[:k], imu=ImuInput(out.t[sel], out.gyro[sel], out.acc[sel], out.mag[sel]))
+    last = len(out1) - 1
+    second = StreamDecoder(MODEL, RATE, attitude_config=cfg)
+    second.set_state(out1.quat[-1], out1.body_rate[-1],
+                     attitude_state=json.loads(json.dumps(first.attitude_state())))
+    sel = out.t * RATE >= k
+    out2 = second.push(f[last:], imu=ImuInput(out.t[sel] - last / RATE, out.gyro[sel],
+                                               out.acc[sel], out.mag[sel]))
+    n = len(out2)
+    dq = _errors(out2.quat[:n], whole.quat[last:last + n])[0]
+    assert np.degrees(dq).max() < 0.05
 
 
 def _allan(x: np.ndarray, n: int) -> float:
