@@ -67,3 +67,8 @@ class RecordingFactory:
                                f"{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
         self._made[key] = files[0]
         return files[0]
+
+    def without_imu(self) -> Path:
+        """The default sources without the IMU, 3 s: one run for every test that needs a
+        recording lacking raw/imu (the lab tools' one-line errors)."""
+        return self.get(imu="", duration_s=3.0)

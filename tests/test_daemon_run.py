@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from ports import free_ports
+from recordings import RecordingFactory
 
 from recording import reader
 
@@ -97,14 +98,10 @@ def test_sigterm_stops_cleanly_with_nothing_lost(tmp_path: Path) -> None:
     assert "body frame: specific force" in out and "attitude error: tilt RMS" in out, out
 
 
-def test_replay_in_place_of_the_hardware_gives_the_same_decoded_motion(tmp_path: Path) -> None:
-    first = tmp_path / "first"
-    first.mkdir()
-    cfg = _config(first, noise=0.0002)
-    proc = subprocess.run(_sixaxis("run", "--config", str(cfg), "--duration", "3", "--quiet"),
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    (original,) = sorted((first / "rec").glob("*.mcap"))
+def test_replay_in_place_of_the_hardware_gives_the_same_decoded_motion(
+        tmp_path: Path, daemon_recordings: RecordingFactory) -> None:
+    # the session's default run (noise 0.2 mV, the IMU, the same decoder settings)
+    original = daemon_recordings.get()
 
     second = tmp_path / "second"
     second.mkdir()

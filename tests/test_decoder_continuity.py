@@ -7,13 +7,12 @@ import json
 import os
 import re
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from liverun import start_run
 from ports import free_ports
 
 import decoder
@@ -262,42 +261,15 @@ def _messages(data: dict[str, reader.TopicData], topic: str) -> list:
 
 
 
-def _children(pid: int) -> list[int]:
-    try:
-        text = Path(f"/proc/{pid}/task/{pid}/children").read_text()
-    except OSError:
-        return []
-    return [int(p) for p in text.split()]
-
-
-def _decoder_pid(supervisor: int) -> int | None:
-    for pid in _children(supervisor):
-        try:
-            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"decode" in argv:
-            return pid
-    return None
-
-
-def _stop(proc: subprocess.Popen[str]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 @pytest.mark.parametrize(("attitude", "catch_up"),
                          [("integrate", True), ("fused", True), ("integrate", False)])
 def test_sigkilled_decoder_resumes_or_flags(tmp_path: Path, attitude: str, catch_up: bool
                                             ) -> None:
     """`sixaxis run` on the noise-free simulator; its decoder process is SIGKILLed after
-    ~4 s and restarted by the supervisor. From the recording: after the restart, δa is
-    back within 10x its pre-kill level, or every sample until then carries FLAG_RESET.
+    ~4 s, restarted by the supervisor, and the run stopped ~2 s after it resumed (by what
+    the live line counts, not by the clock: a loaded machine is slower). From the
+    recording: after the restart, δa is back within 10x its pre-kill level, or every
+    sample until then carries FLAG_RESET.
     With the catch-up (default) the restarted decoder decodes what it missed from the
     recording; without it (decoder.catch_up_s = 0) it bridges the gap."""
     p1, p2, p3 = free_ports(3)
@@ -317,26 +289,23 @@ def test_sigkilled_decoder_resumes_or_flags(tmp_path: Path, attitude: str, catch
         "[service]\n"
         f'state_dir = "{tmp_path / "state"}"\n'
     )
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "sixaxis.cli", "run", "--config", str(cfg),
-                             "--duration", "14"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=tmp_path)
+    run = start_run(cfg, cwd=tmp_path)  # stopped (SIGTERM) when the conditions below are met
     try:
-        assert proc.stdout is not None
-        lines, deadline = 0, time.monotonic() + 90
-        while lines < 4 and time.monotonic() < deadline:  # 4 live lines: decoding for ~4 s
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines += bool(re.match(r"\s*[\d.]+ s  ", line))  # a live line
-        assert lines == 4
-        assert (tmp_path / "state" / CHECKPOINT_FILE).exists()
-        pid = _decoder_pid(proc.pid)
-        assert pid is not None
-        os.kill(pid, signal.SIGKILL)
-        _, err = proc.communicate(timeout=120)
+        run.wait_samples("dec", 4000)  # decoding for ~4 s
+        ckpt = tmp_path / "state" / CHECKPOINT_FILE
+        run.wait_until("the decoder's checkpoint", ckpt.exists)
+        os.kill(run.pid_of("decode"), signal.SIGKILL)
+        run.pid_of("decode", after=1)  # restarted by the supervisor (after its 1 s delay)
+        stalled = run.counts()[1]
+        run.wait_until("decoded samples from the restarted decoder",
+                       lambda: run.counts()[1] > stalled)
+        # ~2 s of live decoding after the resume: its status counters are published
+        run.wait_samples("dec", run.counts()[1] + 2000)
+        run.proc.send_signal(signal.SIGTERM)
+        run.finish()
     finally:
-        _stop(proc)
+        run.kill()
+    err = "".join(run.err)
     assert "decode exited with code -9" in err, err[-3000:]
     (path,) = sorted((tmp_path / "rec").glob("*.mcap"))
     data = reader.load(path)

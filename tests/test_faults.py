@@ -16,11 +16,11 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pytest
+from liverun import Run, start_run
 from ports import free_ports
 
 from config.daemon import DaemonConfig
@@ -47,69 +47,16 @@ def _config(tmp: Path, daq: str, imu: str = "sim://paper-table1?rate=200") -> Pa
     return path
 
 
-@dataclass
-class Run:
-    """A `sixaxis run` in the background; stderr collected by a thread (child pids)."""
-
-    proc: subprocess.Popen[str]
-    err: list[str] = field(default_factory=list)
-    out: str = ""
-
-    def pid_of(self, name: str, after: int = 0, timeout: float = 90.0) -> int:
-        """The pid of the `after`-th start of child `name` (0: the first)."""
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            pids = [int(m.group(1)) for line in list(self.err)
-                    if (m := re.search(rf"started {name} \(pid (\d+)\)", line))]
-            if len(pids) > after:
-                return pids[after]
-            time.sleep(0.1)
-        raise AssertionError(f"{name} never started:\n" + "".join(self.err[-30:]))
-
-    def wait_for(self, pattern: str, timeout: float = 90.0) -> None:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if any(re.search(pattern, line) for line in list(self.err)):
-                return
-            time.sleep(0.1)
-        raise AssertionError(f"no {pattern!r} in the log:\n" + "".join(self.err[-30:]))
-
-    outs: list[str] = field(default_factory=list)
-    pumps: list[threading.Thread] = field(default_factory=list)
-
-    def finish(self, timeout: float = 150.0) -> int:
-        code = self.proc.wait(timeout)
-        for t in self.pumps:
-            t.join(10)
-        self.out = "".join(self.outs)
-        return code
-
-
 @pytest.fixture
 def runs() -> Iterator[list[Run]]:
     made: list[Run] = []
     yield made
     for r in made:
-        if r.proc.poll() is None:
-            r.proc.kill()  # its children follow it (PDEATHSIG)
-            r.proc.wait()
+        r.kill()
 
 
 def _start(cfg: Path, *args: str) -> Run:
-    proc = subprocess.Popen([sys.executable, "-m", "sixaxis.cli", "run", "--config", str(cfg),
-                             "--quiet", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    run = Run(proc)
-
-    def pump(stream: object, into: list[str]) -> None:
-        for line in stream:  # type: ignore[attr-defined]
-            into.append(line)
-
-    for stream, into in ((proc.stderr, run.err), (proc.stdout, run.outs)):
-        t = threading.Thread(target=pump, args=(stream, into), daemon=True)
-        t.start()
-        run.pumps.append(t)
-    return run
+    return start_run(cfg, "--quiet", *args)
 
 
 def _kill(pid: int) -> None:
@@ -133,22 +80,23 @@ def _load_all(directory: Path, topics: list[str]) -> dict[str, list[reader.Topic
 
 @pytest.fixture(scope="module")
 def killed_acquire(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[Path, Run, int]]:
-    """One run (1 kHz) whose acquisition is SIGKILLed once after ~3 s of data."""
+    """One run (1 kHz) whose acquisition is SIGKILLed once after ~2 s of data, stopped
+    (SIGTERM) once the restarted one has published ~2 s more."""
     tmp = tmp_path_factory.mktemp("killed-acquire")
     cfg = _config(tmp, "sim://paper-table1?rate=1000&ac=false&noise=0&block_ms=50")
-    run = _start(cfg, "--duration", "9")
+    run = start_run(cfg)  # with live lines: their sample counts say how far it got
     try:
         pid = run.pid_of("acquire")
-        run.wait_for(r"acquiring from")
-        time.sleep(2.0)
+        run.wait_samples("raw", 2000)
         _kill(pid)
+        at_kill = run.counts()[0]
         run.pid_of("acquire", after=1)  # restarted
+        run.wait_samples("raw", at_kill + 2000)  # and acquiring again for ~2 s
+        run.proc.send_signal(signal.SIGTERM)
         code = run.finish()
         yield tmp, run, code
     finally:
-        if run.proc.poll() is None:
-            run.proc.kill()
-            run.proc.wait()
+        run.kill()
 
 
 def test_acquire_killed_continues_index_and_marks_gap(
@@ -289,13 +237,15 @@ def test_recorder_killed_loses_nothing(
     """SIGKILL of the recorder: the restarted one salvages the truncated file in place and
     catches up from the publishers' backlogs (issue 9): nothing missing, nothing twice."""
     cfg = _config(tmp_path, "sim://paper-table1?rate=1000&ac=false&noise=0&block_ms=50")
-    run = _start(cfg, "--duration", "9")
+    run = start_run(cfg)
     runs.append(run)
     pid = run.pid_of("record")
-    run.wait_for(r"acquiring from")
-    time.sleep(2.5)
+    run.wait_samples("raw", 2500)  # data flowing for ~2.5 s
+    caught = run.count(r"caught up \d+ messages from")
     _kill(pid)
     run.pid_of("record", after=1)
+    run.wait_for(r"caught up \d+ messages from", times=caught + 1)  # the new recorder's
+    run.proc.send_signal(signal.SIGTERM)
     code = run.finish()
     print(run.out)
     assert code == 0, run.out

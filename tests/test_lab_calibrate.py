@@ -220,7 +220,7 @@ def test_cli_writes_a_file_acquisition_loads_json_and_plot(recording: Path,
 
 def test_bad_input_one_line_errors(recording: Path, daemon_recordings: RecordingFactory,
                                    tmp_path: Path) -> None:
-    no_imu = daemon_recordings.get(daq=DAQ, imu="", duration_s=3.0)
+    no_imu = daemon_recordings.without_imu()
     cut = tmp_path / "cut.mcap"
     data = recording.read_bytes()
     cut.write_bytes(data[: len(data) // 2])

@@ -32,7 +32,7 @@ def test_open_run_reads_config_model_rate_and_truth(daemon_recordings: Recording
 
 def test_missing_topic_truncated_file_and_wrong_preset_are_one_line(
         daemon_recordings: RecordingFactory, tmp_path: Path) -> None:
-    path = daemon_recordings.get(imu="")
+    path = daemon_recordings.without_imu()
     with pytest.raises(LabInputError) as e:
         open_run(path, need=["raw/forces", "raw/imu"])
     assert "no raw/imu topic" in str(e.value) and "\n" not in str(e.value)

@@ -331,7 +331,7 @@ def test_report_bad_input_is_one_line_and_exit_2(
         daemon_recordings: RecordingFactory, tmp_path: Path,
         capsys: pytest.CaptureFixture[str]) -> None:
     rec = daemon_recordings.get()
-    no_imu = daemon_recordings.get(imu="")
+    no_imu = daemon_recordings.without_imu()
     line = _one_line_error(*_report(capsys, str(no_imu), "-q", "-o", str(tmp_path / "a")))
     assert f"{no_imu}: no raw/imu topic" in line
     no_dec = _copy(rec, tmp_path / "nodec.mcap", drop=("decoded",))

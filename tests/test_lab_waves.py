@@ -23,19 +23,34 @@ from decoder import quaternion as quat_ops
 from decoder.simulate import SCENARIOS, jonswap, simulate
 from imu.sim import SimImuSource
 from lab.waves import SETTLE_PERIODS, fill_holes, integrate_heave, zero_upcrossing
+from sixaxis.cli import main
 
-# 1300 s of a random sea (Hs 2 m, Tp 8 s) in ~26 s: the sources pace at 50x the wall clock
+# 1300 s of a random sea (Hs 2 m, Tp 8 s) in ~13 s: the sources pace at 100x the wall clock
 # and end after 1300 s of stream (the run then stops by itself, loaded machine or not).
 SEA_S = 1300
-DAQ = (f"sim://jonswap?rate=100&ac=false&noise=0.0002&speed=50&block_ms=2000"
+DAQ = (f"sim://jonswap?rate=100&ac=false&noise=0.0002&speed=100&block_ms=2000"
        f"&duration={SEA_S}")
-IMU = f"sim://jonswap?rate=50&speed=50&block=100&model=wt901&duration={SEA_S}"
+IMU = f"sim://jonswap?rate=50&speed=100&block=100&model=wt901&duration={SEA_S}"
 DECODER = 'imu_model = "wt901"\nimu_rate_hz = 50.0'
 
 
 def sixaxis(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "sixaxis.cli", *args], capture_output=True,
                           text=True, timeout=300, cwd=cwd)
+
+
+def waves_in_process(capsys: pytest.CaptureFixture[str], *args: str
+                     ) -> subprocess.CompletedProcess[str]:
+    """`sixaxis waves ARGS` through the same entry point, in this process: the argument
+    and input checks without a new interpreter's start-up each (the real command line
+    runs in test_waves_hs_within_5_percent_of_a_simulated_sea)."""
+    capsys.readouterr()
+    try:
+        code = main(["waves", *args])
+    except SystemExit as exc:  # argparse's usage errors
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(["sixaxis", "waves", *args], code, out, err)
 
 
 def true_heave(t: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -124,29 +139,31 @@ def test_heave_of_a_sine_and_its_zero_crossings() -> None:
 
 
 def test_waves_bad_input_is_one_line(daemon_recordings: RecordingFactory, sea: Path,
-                                     tmp_path: Path) -> None:
+                                     tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
     short = daemon_recordings.get()  # the default 6 s run
-    p = sixaxis("waves", str(short), "-o", str(tmp_path / "s"))
+    p = waves_in_process(capsys, str(short), "-o", str(tmp_path / "s"))
     assert p.returncode == 2 and p.stdout == ""
     (line,) = p.stderr.strip().splitlines()
     assert "too short for the window" in line and "needs 1200 s" in line and "--window" in line
     cut = tmp_path / "cut.mcap"
     data = sea.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
-    p = sixaxis("waves", str(cut))
+    p = waves_in_process(capsys, str(cut))
     (line,) = p.stderr.strip().splitlines()
     assert p.returncode == 2 and "truncated recording" in line and "sixaxis recover" in line
     for args, what in ((["--band", "0.04", "60"], "Nyquist"),
                        (["--segment", "10"], "--segment 10"),
                        (["--window", "100"], "longer than the window")):
-        p = sixaxis("waves", str(sea), "-o", str(tmp_path / "b"), *args)
+        p = waves_in_process(capsys, str(sea), "-o", str(tmp_path / "b"), *args)
         (line,) = p.stderr.strip().splitlines()
         assert p.returncode == 2 and what in line, line
-    p = sixaxis("waves", str(tmp_path / "absent.mcap"))
+    p = waves_in_process(capsys, str(tmp_path / "absent.mcap"))
     assert p.returncode == 2 and "no such file" in p.stderr
 
 
-def test_waves_without_decoded_topic(tmp_path: Path) -> None:
+def test_waves_without_decoded_topic(tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
     """A recording of the acquisition alone (the decoder was not running)."""
     raw, status = free_ports(2)
     cfg = tmp_path / "daemon.toml"
@@ -163,12 +180,14 @@ def test_waves_without_decoded_topic(tmp_path: Path) -> None:
         acq = sixaxis("acquire", "--config", str(cfg), "--wait-subscribers", "1",
                       "--duration", "1.5")
         assert acq.returncode == 0, acq.stderr
-        time.sleep(1.0)
+        deadline = time.monotonic() + 60
+        while not list((tmp_path / "rec").glob("*.mcap")) and time.monotonic() < deadline:
+            time.sleep(0.05)  # the recorder has opened its file
     finally:
         rec.send_signal(signal.SIGTERM)
         rec.wait(timeout=30)
     (path,) = sorted((tmp_path / "rec").glob("*.mcap"))
-    p = sixaxis("waves", str(path))
+    p = waves_in_process(capsys, str(path))
     (line,) = p.stderr.strip().splitlines()
     assert p.returncode == 2 and "no decoded topic" in line and "decoder was not running" in line
 

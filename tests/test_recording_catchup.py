@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,6 +56,9 @@ class Feed:
     imu: int = 0
     status: int = 0  # messages published
     stop: threading.Event = field(default_factory=threading.Event)
+    # set: publish nothing more but keep the socket and its backlog open (until `stop`)
+    pause: threading.Event = field(default_factory=threading.Event)
+    paused: threading.Event = field(default_factory=threading.Event)
     ready: threading.Event = field(default_factory=threading.Event)
     error: list[BaseException] = field(default_factory=list)
 
@@ -74,6 +77,10 @@ class Feed:
                 t0 = time.monotonic()
                 k = 0
                 while not self.stop.is_set():
+                    if self.pause.is_set():
+                        self.paused.set()
+                        self.stop.wait(0.05)
+                        continue
                     block = synth.force_block(self.forces, n, rate_hz=self.rate_hz)
                     block.header.source = self.source
                     pub.publish(block)
@@ -108,6 +115,33 @@ def start_recorder(tmp: Path, endpoint: str, log_name: str) -> subprocess.Popen[
 
 def logs(tmp: Path) -> str:
     return "\n".join(p.read_text()[-3000:] for p in sorted(tmp.glob("rec*.log")))
+
+
+def recorded_forces(folder: Path) -> np.ndarray:
+    """The force sample indices on disk so far (flushed chunks, files still open too)."""
+    try:
+        idx = [td.sample_index for p in sorted(folder.glob("*.mcap"))
+               for td in reader.load(p, topics=[TOPIC_FORCES], allow_truncated=True).values()]
+    except Exception:  # a file being salvaged in place right now: read it next time
+        idx = []
+    return np.concatenate(idx) if idx else np.zeros(0, dtype=np.int64)
+
+
+def wait_until(what: str, done: Callable[[], bool], timeout: float = 120.0,
+               required: bool = True) -> None:
+    """Poll `done` (a condition, not a clock: a loaded machine is slower) until true;
+    not `required`: go on after the timeout (the assertions that follow say what failed)."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() > deadline:
+            assert not required, f"{what}: not within {timeout:g} s"
+            return
+        time.sleep(0.2)
+
+
+def logged(tmp: Path, log_name: str, text: str) -> bool:
+    path = tmp / log_name
+    return path.exists() and text in path.read_text()
 
 
 def read_all(folder: Path) -> dict[str, list[reader.TopicData]]:
@@ -147,14 +181,23 @@ def test_sigkill_at_random_moments_loses_nothing(
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
             time.sleep(rng.uniform(0.0, 2.0))
-        time.sleep(4.0)  # the last recorder catches up and records live
+        # the last recorder catches up, then records live: samples published after its
+        # catch-up reach the disk
+        wait_until("the last recorder's catch-up", lambda: logged(tmp_path, "rec2.log",
+                                                                  "caught up"))
+        live = feed.forces
+        rec = tmp_path / "rec"
+        wait_until("live samples on disk", lambda: recorded_forces(rec).max(initial=-1) >= live)
+        feed.pause.set()  # nothing more published; the backlog stays up
+        assert feed.paused.wait(10)
+        wait_until("every published sample on disk",
+                   lambda: recorded_forces(rec).size >= feed.forces, timeout=60, required=False)
+        procs[-1].send_signal(signal.SIGTERM)
+        procs[-1].wait(30)
     finally:
         feed.stop.set()
         thread.join(10)
     assert not feed.error, feed.error
-    time.sleep(1.5)  # the last blocks arrive
-    procs[-1].send_signal(signal.SIGTERM)
-    procs[-1].wait(30)
     assert procs[-1].returncode == 0, logs(tmp_path)
 
     data = read_all(tmp_path / "rec")
@@ -208,27 +251,35 @@ def test_a_killed_publisher_leaves_a_gap_record(
         procs.append(p)  # type: ignore[arg-type]
         return p
 
+    folder = tmp_path / "rec"
     pub1 = feed(0, 0)
     rec = start_recorder(tmp_path, endpoint, "rec0.log")
     procs.append(rec)
-    time.sleep(4.0)
-    rec.send_signal(signal.SIGKILL)  # the recorder is down ...
+    # recording: ~2 s of samples flushed to disk (what the salvage keeps) ...
+    wait_until("the first recorder's samples on disk",
+               lambda: recorded_forces(folder).size >= 2000)
+    rec.send_signal(signal.SIGKILL)  # ... when the recorder goes down ...
     rec.wait(10)
-    time.sleep(1.0)
-    pub1.send_signal(signal.SIGKILL)  # ... when the publisher dies: its backlog with it
+    time.sleep(1.0)  # ... for a while, the publisher going on unseen ...
+    pub1.send_signal(signal.SIGKILL)  # ... and dies: its backlog with it
     pub1.wait(10)
     assert pub1.stdout is not None
     published = [int(x) for x in pub1.stdout.read().split()]
     end1 = published[-1]
     # A DAQ whose sample counter goes on (a restarted device driver, a replay offset).
     pub2 = feed(end1 + 500, 500 if producer_gap else 0)
-    time.sleep(1.0)
+    assert pub2.stdout is not None
+    first2 = int(pub2.stdout.readline())  # it publishes
     rec = start_recorder(tmp_path, endpoint, "rec1.log")
     procs.append(rec)
-    time.sleep(4.0)
+    # the new recorder caught up from the new publisher's backlog and records it live
+    wait_until("the second recorder's catch-up", lambda: logged(tmp_path, "rec1.log",
+                                                                "caught up"))
+    live = first2 + 1000
+    wait_until("live samples of the new publisher on disk",
+               lambda: recorded_forces(folder).max(initial=-1) >= live)
     pub2.kill()
     pub2.wait(10)
-    time.sleep(0.5)
     rec.send_signal(signal.SIGTERM)
     rec.wait(30)
     assert rec.returncode == 0, logs(tmp_path)
