@@ -13,7 +13,7 @@ from wire.messages import TOPIC_DECODED, TOPIC_FORCES, TOPIC_STATUS, Status
 def test_replay_at_speed_0_through_the_whole_daemon_loses_nothing(
         daemon_recordings: RecordingFactory) -> None:
     source = daemon_recordings.get()  # 6 s of 1 kHz data made by the daemon itself
-    duration = 6.0
+    duration = 3.0  # the assertions scale with it: 3 s at speed 0 is > 9 s of data
     path = daemon_recordings.get(daq=f"replay://{source}?speed=0&loop=true", imu="",
                                  duration_s=duration, extra="[bus]\nlossless = true\n")
     data = reader.load(path)

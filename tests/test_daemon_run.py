@@ -11,9 +11,11 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytest
 from ports import free_ports
 from recordings import RecordingFactory
 
@@ -46,10 +48,52 @@ def _sixaxis(*args: str) -> list[str]:
     return [sys.executable, "-m", "sixaxis.cli", *args]
 
 
-def test_run_for_a_duration_records_and_decodes_everything(tmp_path: Path) -> None:
-    cfg = _config(tmp_path, noise=0.0)
-    proc = subprocess.run(_sixaxis("run", "--config", str(cfg), "--duration", "4"),
-                          capture_output=True, text=True, timeout=120)
+SHADOWS = {  # files that would break the daemon if its processes imported them
+    "coverage.py": "raise SystemExit('the working folder shadowed coverage')\n",
+    "config/__init__.py": "raise SystemExit('the working folder shadowed config')\n",
+    "decoder/__init__.py": "raise SystemExit('the working folder shadowed decoder')\n",
+    "wire/__init__.py": "raise SystemExit('the working folder shadowed wire')\n",
+}
+
+
+@dataclass
+class Finished:
+    proc: subprocess.CompletedProcess[str]
+    folder: Path
+
+
+@pytest.fixture(scope="module")
+def noise_free_run(tmp_path_factory: pytest.TempPathFactory) -> Finished:
+    """`sixaxis run --duration 4` on the noise-free simulator, started as a person does
+    (the installed `sixaxis` command) from a folder holding modules named like the
+    daemon's own: one run for the two tests below."""
+    tmp = tmp_path_factory.mktemp("noise-free")
+    work = tmp / "work"
+    for name, text in SHADOWS.items():
+        (work / name).parent.mkdir(parents=True, exist_ok=True)
+        (work / name).write_text(text)
+    cfg = _config(tmp, noise=0.0)
+    entry = Path(sys.executable).parent / "sixaxis"
+    proc = subprocess.run([str(entry), "run", "--config", str(cfg), "--duration", "4"],
+                          cwd=work, capture_output=True, text=True, timeout=180)
+    return Finished(proc, tmp)
+
+
+def test_run_from_a_folder_with_shadowing_modules(noise_free_run: Finished) -> None:
+    """`sixaxis run` behaves the same whatever folder it is started from. The folder a
+    person starts the daemon from may hold anything: a `coverage.py` (numba imports
+    `coverage` when it is importable), or folders named like the daemon's own packages
+    (`config/`, `decoder/`). None of them may be imported by the daemon's processes: the
+    supervisor starts its children with `python -P`."""
+    proc = noise_free_run.proc
+    out = proc.stdout + proc.stderr
+    assert "shadowed" not in out, out[-3000:]
+    assert proc.returncode == 0, out[-3000:]
+    assert "self-check: OK" in proc.stdout, out[-3000:]
+
+
+def test_run_for_a_duration_records_and_decodes_everything(noise_free_run: Finished) -> None:
+    proc, tmp_path = noise_free_run.proc, noise_free_run.folder
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = proc.stdout
     assert "self-check: OK" in out, out

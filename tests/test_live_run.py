@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -60,7 +61,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Outputs:
         f'[recorder]\ndirectory = "{tmp / "rec"}"\nstatus_endpoint = "tcp://127.0.0.1:{p3}"\n'
         f'[service]\nstate_dir = "{tmp / "state"}"\n')
     env = {k: v for k, v in os.environ.items() if k != "COLUMNS"}  # a pipe: every field
-    run = subprocess.Popen([*CMD, "run", "--config", str(cfg), "--duration", "12"],
+    # stopped (SIGTERM) once the tap beside it is done: > 6 live lines by then
+    run = subprocess.Popen([*CMD, "run", "--config", str(cfg)],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         assert run.stdout is not None
@@ -74,6 +76,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Outputs:
         tap = subprocess.run([*CMD, "tap", "--stats", "--config", str(cfg), "--duration", "5"],
                              capture_output=True, text=True, timeout=120,
                              env=dict(env, COLUMNS="80"))
+        run.send_signal(signal.SIGTERM)
         rest, err = run.communicate(timeout=120)
     finally:
         if run.poll() is None:
