@@ -241,6 +241,7 @@ def test_recorder_killed_loses_nothing(
     runs.append(run)
     pid = run.pid_of("record")
     run.wait_samples("raw", 2500)  # data flowing for ~2.5 s
+    run.wait_for(r"caught up \d+ messages from")  # the first recorder's start-up catch-up
     caught = run.count(r"caught up \d+ messages from")
     _kill(pid)
     run.pid_of("record", after=1)
