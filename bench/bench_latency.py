@@ -1,9 +1,10 @@
 """Latency and CPU of the whole daemon (`sixaxis run`) on the replay source.
 
 For each rate: a recording of the simulated sensor is made once (as fast as the
-simulator goes, not paced), then `sixaxis run` plays it with `acquire.daq =
-replay://FILE?speed=1&loop=true` (paced as acquired, so the simulator's physics is not
-what is measured), decodes and records for `--warmup + --seconds`. Afterwards the
+simulator goes, not paced; blocks of `--block-ms`, by default the source's own default
+for the rate: 100 ms up to 100 kHz, 50 ms above), then `sixaxis run` plays it with
+`acquire.daq = replay://FILE?speed=1&loop=true` (paced as acquired, so the simulator's
+physics is not what is measured), decodes and records for `--warmup + --seconds`. Afterwards the
 daemon's own recording is read back; every message carries `header.publish_mono_ns`
 (docs/messages.md 3.1), and the recorder stamps its receive time as the MCAP log_time:
 
@@ -44,7 +45,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_soak import _children, _free_ports, _sample
 
 
-def make_recording(rate: float, seconds: float, block_ms: float, out: Path) -> Path:
+def make_recording(rate: float, seconds: float, block_ms: float | None, out: Path) -> Path:
     """`seconds` of the simulated sensor's raw/forces, recorded as the daemon would.
 
     Reused when `out` already holds one (the simulator takes about a minute for 10 s at
@@ -56,8 +57,10 @@ def make_recording(rate: float, seconds: float, block_ms: float, out: Path) -> P
     from recording.writer import Recorder
     from wire import codec
 
+    # No block_ms: the source's default for the rate (daq.base.default_block_ms).
+    blocks = "" if block_ms is None else f"&block_ms={block_ms:g}"
     src = SimForceSource(f"sim://paper-table1?rate={rate:g}&realtime=false&ac=false"
-                         f"&block_ms={block_ms:g}&duration={seconds:g}")
+                         f"{blocks}&duration={seconds:g}")
     src.start()
     rec = Recorder(out, compression="lz4")
     seq = 0
@@ -163,11 +166,14 @@ def _wait_for_children(proc: subprocess.Popen[str], names: set[str],
     return kids
 
 
-def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s: float,
+def run_one(rate: float, seconds: float, warmup: float, block_ms: float | None, loop_s: float,
             compression: str, tmp: Path, cache: Path, attitude: str | None,
             chunk_mb: float | None
             ) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
-    src_dir = cache / f"src-{rate:g}Hz-{loop_s:g}s-{block_ms:g}ms"
+    from daq.base import default_block_ms
+
+    ms = default_block_ms(rate) if block_ms is None else block_ms
+    src_dir = cache / f"src-{rate:g}Hz-{loop_s:g}s-{ms:g}ms"
     t0 = time.monotonic()
     recording = make_recording(rate, loop_s, block_ms, src_dir)
     print(f"  recording of {loop_s:g} s at {rate:g} Hz ready in {time.monotonic() - t0:.1f} s",
@@ -233,7 +239,9 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0, help="measured time per rate")
     ap.add_argument("--warmup", type=float, default=12.0,
                     help="seconds after the acquisition started before measuring")
-    ap.add_argument("--block-ms", type=float, default=100.0)
+    ap.add_argument("--block-ms", type=float, default=None,
+                    help="block length of the simulated DAQ, ms (default: the source's "
+                    "default for the rate, 100 ms up to 100 kHz and 50 ms above)")
     ap.add_argument("--loop-s", type=float, default=10.0,
                     help="length of the recording that is replayed in a loop")
     ap.add_argument("--compression", default="zstd", help="recorder.compression")
@@ -244,7 +252,9 @@ def main() -> int:
                     help="keep the replayed recordings here between runs")
     args = ap.parse_args()
     env_note = os.environ.get("OPENBLAS_NUM_THREADS", "unset (the CLI pins 1)")
-    print(f"latency: replay source paced at speed 1, blocks of {args.block_ms:g} ms, "
+    blocks = ("the source's default (100 ms, 50 ms above 100 kHz)" if args.block_ms is None
+              else f"{args.block_ms:g} ms")
+    print(f"latency: replay source paced at speed 1, blocks of {blocks}, "
           f"{args.seconds:g} s measured after {args.warmup:g} s, recorder "
           f"{args.compression}, attitude {args.attitude or 'default (fused)'}, "
           f"OPENBLAS_NUM_THREADS {env_note}; ms as p50 / p99 / max")

@@ -22,6 +22,20 @@ from wire.messages import ForceBlock, Gap, Status
 
 ForceEvent = ForceBlock | Gap | Status
 
+# Block length of the sources with a `block_ms` option (sim, nidaqmx) when the URL gives
+# none: 100 ms, and 50 ms above 100 kHz. A block is decoded as a whole before any of it
+# is published, so its latency grows with its samples: 20,000 (100 ms at 200 kHz) take
+# the fused decoder past the 50 ms target on a loaded 2-core machine, 10,000 do not
+# (BENCHMARKS.md, "Latency and CPU of the whole daemon"). An explicit block_ms wins.
+BLOCK_MS = 100.0
+FAST_BLOCK_MS = 50.0
+FAST_RATE_HZ = 100_000.0
+
+
+def default_block_ms(rate_hz: float) -> float:
+    """The block length, ms, of a source at `rate_hz` whose URL gives no block_ms."""
+    return BLOCK_MS if rate_hz <= FAST_RATE_HZ else FAST_BLOCK_MS
+
 
 class ForceSource(ABC):
     """A stream of 12-channel force blocks."""

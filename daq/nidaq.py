@@ -37,7 +37,7 @@ import numpy as np
 
 from config.calibration import Calibration, resolve
 from config.urls import Option, SourceURLError, parse
-from daq.base import ForceEvent, ForceSource
+from daq.base import ForceEvent, ForceSource, default_block_ms
 from daq.clock import SampleClock
 from daq.errors import DaqFailed, DaqUnavailable
 from wire.messages import TOPIC_FORCES, ForceBlock, Gap, Header, Status
@@ -52,7 +52,7 @@ OPTIONS: dict[str, Option] = {
     "range": Option(float, 0.0, "input range +-V on all channels; 0 = each channel's range_v "
                     "from the calibration"),
     "terminal": Option(str, "diff", "terminal configuration"),
-    "block_ms": Option(float, 100.0, "block length, ms (50-100 typical)"),
+    "block_ms": Option(float, None, "block length, ms (default 100, 50 above 100 kHz)"),
     "buffer_s": Option(float, 2.0, "driver input buffer, s (at least DAQmx's default)"),
     "grpc": Option(str, "", "HOST:PORT of an NI gRPC Device Server; empty = local driver"),
     "session": Option(str, "sixaxis", "task name (and gRPC session name)"),
@@ -182,6 +182,7 @@ def parse_url(url: str) -> NidaqSettings:
     su = parse(url, SCHEME, OPTIONS, USAGE)
     o = su.options
     errors: list[str] = []
+    block_ms = o["block_ms"] if o["block_ms"] is not None else default_block_ms(o["rate"])
     channels: list[str] = []
     try:
         channels = unflatten_channel_string(su.target) if su.target else []
@@ -200,9 +201,9 @@ def parse_url(url: str) -> NidaqSettings:
         errors.append(f"rate={o['rate']}: expected > 0")
     if not (o["range"] == 0 or o["range"] > 0):
         errors.append(f"range={o['range']}: expected > 0 (or 0 for the calibration's ranges)")
-    if not 1 <= o["block_ms"] <= 1000:
-        errors.append(f"block_ms={o['block_ms']}: expected 1..1000")
-    if not o["buffer_s"] * 1000 >= 2 * o["block_ms"]:
+    if not 1 <= block_ms <= 1000:
+        errors.append(f"block_ms={block_ms}: expected 1..1000")
+    if not o["buffer_s"] * 1000 >= 2 * block_ms:
         errors.append(f"buffer_s={o['buffer_s']}: expected at least two blocks")
     if o["grpc"] and ":" not in o["grpc"]:
         errors.append(f"grpc={o['grpc']!r}: expected HOST:PORT (the server's default port "
@@ -212,7 +213,7 @@ def parse_url(url: str) -> NidaqSettings:
     if errors:
         raise SourceURLError(f"{url!r}: " + "; ".join(errors) + f" (form: {USAGE})")
     return NidaqSettings(tuple(channels), float(o["rate"]), float(o["range"]),
-                         o["terminal"].lower(), float(o["block_ms"]), float(o["buffer_s"]),
+                         o["terminal"].lower(), float(block_ms), float(o["buffer_s"]),
                          o["grpc"], o["session"], float(o["timeout_s"]), int(o["restarts"]))
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from config.calibration import Calibration, default_calibration, resolve
 from config.urls import Option, SourceURLError, parse
-from daq.base import ForceEvent, ForceSource
+from daq.base import ForceEvent, ForceSource, default_block_ms
 from daq.charge_amp import ChargeAmpChain
 from wire.messages import F64, ForceBlock, Header
 
@@ -46,7 +46,7 @@ OPTIONS: dict[str, Option] = {
     "noise": Option(float, 0.0002, "white noise at the amplifier output, V RMS"),
     "ac": Option(bool, True, "AC coupling (first-order high-pass); false = ideal DC"),
     "tau": Option(float, 10.0, "AC coupling time constant, s (inf = DC)"),
-    "block_ms": Option(float, 100.0, "block length, ms"),
+    "block_ms": Option(float, None, "block length, ms (default 100, 50 above 100 kHz)"),
     "dead": Option(str, "", "channels (0-11, comma separated) that read only noise"),
     "model": Option(str, "", "sensor model preset; empty = the daemon's preset or paper-sim"),
     "duration": Option(float, 0.0, "stop (EOFError) after this many seconds; 0 = endless"),
@@ -84,14 +84,15 @@ class SimForceSource(ForceSource):
         su = parse(url, SCHEME, OPTIONS, USAGE)
         o = su.options
         errors: list[str] = []
+        block_ms = o["block_ms"] if o["block_ms"] is not None else default_block_ms(o["rate"])
         if su.target not in SCENARIOS:
             errors.append(f"unknown scenario {su.target!r} (known: {', '.join(SCENARIOS)})")
         if not o["rate"] > 0:
             errors.append(f"rate={o['rate']}: expected > 0")
         if not o["tau"] > 0:
             errors.append(f"tau={o['tau']}: expected > 0 (inf for DC coupling)")
-        if not 1 <= o["block_ms"] <= 10000:
-            errors.append(f"block_ms={o['block_ms']}: expected 1..10000")
+        if not 1 <= block_ms <= 10000:
+            errors.append(f"block_ms={block_ms}: expected 1..10000")
         if not (o["rest_s"] >= 0 and math.isfinite(o["rest_s"])):
             errors.append(f"rest_s={o['rest_s']}: expected >= 0")
         if not (o["noise"] >= 0 and math.isfinite(o["noise"])):
@@ -117,7 +118,7 @@ class SimForceSource(ForceSource):
         self.rate_hz = float(o["rate"])
         self.realtime = bool(o["realtime"])
         self.speed = float(o["speed"])
-        self.block = max(1, round(o["block_ms"] * 1e-3 * self.rate_hz))
+        self.block = max(1, round(block_ms * 1e-3 * self.rate_hz))
         self.tau_s = float(o["tau"]) if o["ac"] else math.inf
         self.noise_v = float(o["noise"])
         self.seed = int(o["seed"])

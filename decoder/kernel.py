@@ -191,7 +191,8 @@ def magnus4_block(a, a0, lo, m, total, coef, taps, lam, lam_g1, lam_g2, h,  # ty
 @_jit(_ROTATE_SIG)
 def rotate_pairs(quat, x, g, out):  # type: ignore[no-untyped-def]  # pragma: no cover
     """out[0] = R(q) x[0:3] + g, out[1] = R(q) x[3:6] (q v q* for a non-unit q), per
-    sample; quat (n, 4) [x, y, z, w], x (>= 6, >= n), g (3,), out (2, 3, n)."""
+    sample; quat (n, 4) [x, y, z, w], x (>= 6, >= n), g (3,), out (2, n, 3): sample-major,
+    as the wire writes them (a transposed layout would cost a strided copy per block)."""
     n = quat.shape[0]
     for i in range(n):
         qx, qy, qz, qw = quat[i, 0], quat[i, 1], quat[i, 2], quat[i, 3]
@@ -205,10 +206,10 @@ def rotate_pairs(quat, x, g, out):  # type: ignore[no-untyped-def]  # pragma: no
         r02, r20 = 2.0 * (xz + wy), 2.0 * (xz - wy)
         r12, r21 = 2.0 * (yz - wx), 2.0 * (yz + wx)
         vx, vy, vz = x[0, i], x[1, i], x[2, i]
-        out[0, 0, i] = (r00 * vx + r01 * vy + r02 * vz) + g[0]
-        out[0, 1, i] = (r10 * vx + r11 * vy + r12 * vz) + g[1]
-        out[0, 2, i] = (r20 * vx + r21 * vy + r22 * vz) + g[2]
+        out[0, i, 0] = (r00 * vx + r01 * vy + r02 * vz) + g[0]
+        out[0, i, 1] = (r10 * vx + r11 * vy + r12 * vz) + g[1]
+        out[0, i, 2] = (r20 * vx + r21 * vy + r22 * vz) + g[2]
         vx, vy, vz = x[3, i], x[4, i], x[5, i]
-        out[1, 0, i] = r00 * vx + r01 * vy + r02 * vz
-        out[1, 1, i] = r10 * vx + r11 * vy + r12 * vz
-        out[1, 2, i] = r20 * vx + r21 * vy + r22 * vz
+        out[1, i, 0] = r00 * vx + r01 * vy + r02 * vz
+        out[1, i, 1] = r10 * vx + r11 * vy + r12 * vz
+        out[1, i, 2] = r20 * vx + r21 * vy + r22 * vz

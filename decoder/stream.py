@@ -422,19 +422,19 @@ class StreamDecoder:
         n = quat.shape[0]
         self._pending_x, self._pending_flags = x[:, n:], flags[n:]
         x, flags = x[:, :n], flags[:n]
-        if self._rotate_pairs is not None:  # magnus4, compiled: one loop, g added
-            both = np.empty((2, 3, n))
-            self._rotate_pairs(quat, x, self._g, both)
-            acc, eps = both[0], both[1]
+        if self._rotate_pairs is not None:  # magnus4, compiled: one loop, g added, (n, 3)
+            pair = np.empty((2, n, 3))
+            self._rotate_pairs(quat, x, self._g, pair)
+            acc, eps = pair[0], pair[1]
         elif self._scaled:  # magnus4: rows 0-5 of x are already a - g and alpha_b
             both = self._rotate(quat, x, n)
-            acc = both[0] + self.model.g[:, None]
-            eps = both[1]
+            acc = (both[0] + self.model.g[:, None]).T
+            eps = both[1].T
         else:
             with np.errstate(over="ignore", invalid="ignore"):  # "paper" may overflow (drift)
                 both = self._rotate(quat, x, n)
-                acc = both[0] * self.inv_mass + self.model.g[:, None]
-                eps = both[1] * self.alpha_gain
+                acc = (both[0] * self.inv_mass + self.model.g[:, None]).T
+                eps = (both[1] * self.alpha_gain).T
         if self._fused is not None:
             sigma = self._fused.sigma.T
         else:
@@ -443,7 +443,7 @@ class StreamDecoder:
             fa, eb = x[0:3].T, x[3:6].T
         else:  # "paper": rows are F_a and F_e in N
             fa, eb = (x[0:3] * self.inv_mass).T, (x[3:6] * self.alpha_gain).T
-        out = DecodeResult(acc.T, eps.T, quat, rate.T, x[6:].T, flags, self.emitted,
+        out = DecodeResult(acc, eps, quat, rate.T, x[6:].T, flags, self.emitted,
                            self.method, fa, eb, sigma, self.attitude)
         self.emitted += n
         return out

@@ -72,6 +72,7 @@ from wire.messages import (
     ImuBlock,
     Message,
     Status,
+    ViewSample,
     now_ns,
 )
 
@@ -415,9 +416,10 @@ class DecodeService:
             return self._last_attitude_state
         return self.stream.attitude_state()
 
-    def _view_forces(self, first: int, n: int) -> ForceBlock | None:
-        """A force block (in newtons) of exactly samples first .. first + n - 1, from the
-        blocks pushed: decoded blocks lag force blocks by the decoder's look-ahead."""
+    def _view_forces(self, first: int, n: int) -> list[tuple[int, F64]] | None:
+        """The pushed force blocks (first index, newtons) holding samples first ..
+        first + n - 1 (decoded blocks lag force blocks by the decoder's look-ahead), or
+        None when some are missing. Not joined: the view takes a few rows of them."""
         while self._recent and self._recent[0][0] + len(self._recent[0][1]) <= first:
             self._recent.popleft()
         parts, idx = [], first
@@ -426,15 +428,27 @@ class DecodeService:
                 break
             if start > idx or start + len(f) <= idx:
                 continue
-            take = f[idx - start:min(len(f), first + n - start)]
-            parts.append(take)
-            idx += len(take)
-        if idx != first + n:
-            return None
-        newtons = np.concatenate(parts)
-        h = Header(seq=0, first_sample=first, rate_hz=self.rate, utc_ns=0, mono_ns=0)
-        return ForceBlock(header=h, volts=newtons, scale_n_per_v=np.ones(12),
-                          offset_v=np.zeros(12), saturated=np.zeros(newtons.shape, dtype=bool))
+            parts.append((start, f))
+            idx = min(start + len(f), first + n)
+        return parts if idx == first + n else None
+
+    def _views(self, block: DecodedBlock, n: int) -> list[ViewSample]:
+        """The view samples of a decoded block, with the branch forces of their samples.
+
+        Only the decimated rows of the forces are read (a 200 kHz block has 20,000
+        samples and 5 view samples): joining and rescaling the whole block for them
+        cost more than the rest of the view."""
+        first = block.header.first_sample
+        views = list(codec.view_samples(block, None, max_rate_hz=self.cfg.decoder.view_rate_hz))
+        parts = self._view_forces(first, n)
+        if parts is not None:
+            for v in views:
+                i = v.header.first_sample
+                for start, f in parts:
+                    if start <= i < start + len(f):
+                        v.forces_n = [float(x) for x in f[i - start]]
+                        break
+        return views
 
     def _emit(self, res: DecodeResult) -> list[Message]:
         n = len(res)
@@ -477,8 +491,7 @@ class DecodeService:
         self.stats.samples_out += n
         self.stats.blocks_out += 1
         out: list[Message] = [block]
-        out.extend(codec.view_samples(block, self._view_forces(first, n),
-                                      max_rate_hz=self.cfg.decoder.view_rate_hz))
+        out.extend(self._views(block, n))
         return out
 
     def _flag_reset(self, flags: npt.NDArray[np.uint32], sigma: F64 | None,
@@ -490,9 +503,16 @@ class DecodeService:
             bad = np.ones(n, dtype=bool)
         else:
             bad = np.zeros(n, dtype=bool)
-            worst = None if sigma is None else np.nan_to_num(np.max(sigma, axis=1), nan=math.inf)
+
+            def worst(rows: slice = slice(None)) -> F64:
+                # the larger sigma of each sample (NaN: untrusted); only when needed
+                assert sigma is not None
+                out: F64 = np.nan_to_num(np.max(sigma[rows], axis=1), nan=math.inf)
+                return out
+
             bound, self._bridge_bound = self._bridge_bound, None
-            if bound is not None and worst is not None and n and worst[0] >= 0.5 * bound:
+            if (bound is not None and sigma is not None and n
+                    and worst(slice(0, 1))[0] >= 0.5 * bound):
                 self._drift = None  # the filter knows how uncertain it is: its sigma decides
             if self._drift is not None:
                 theta, rate_err, i0 = self._drift
@@ -506,10 +526,10 @@ class DecodeService:
                                 self.cfg.decoder.reset_sigma_deg, first + k)
                     self._distrust()
             if self.resetting:
-                if worst is None:
+                if sigma is None:
                     bad[:] = True
                 else:
-                    good = worst <= self.reset_rad
+                    good = worst() <= self.reset_rad
                     k = int(np.argmax(good)) if good.any() else n
                     bad[:k] = True
                     if k < n:

@@ -997,3 +997,16 @@ def test_acquisition_exits_nonzero_and_closes_a_failed_source(
     assert isinstance(final, Status) and final.component == "acquire"
     assert final.text.startswith("acquisition ended: source failed: nidaqmx://")
     assert "PERMISSION_DENIED" in final.text and final.counters["daq.fatal"] == 1
+
+
+@pytest.mark.parametrize("query, block_ms", [
+    ("rate=1000", 100.0),
+    ("rate=100000", 100.0),
+    ("rate=200000", 50.0),  # above 100 kHz: half the samples per block (latency)
+    ("rate=200000&block_ms=100", 100.0),  # an explicit block_ms wins
+    ("rate=1000&block_ms=20", 20.0),
+])
+def test_default_block_ms_depends_on_the_rate(query: str, block_ms: float) -> None:
+    from daq.nidaq import parse_url
+
+    assert parse_url(f"nidaqmx://Dev1/ai0:11?{query}").block_ms == block_ms

@@ -131,3 +131,19 @@ def test_bad_sim_urls(url: str, part: str) -> None:
     with pytest.raises(SourceURLError, match="form: sim://") as err:
         open_source(url)
     assert part in str(err.value)
+
+
+@pytest.mark.parametrize("rate, query, samples", [
+    (1000.0, "", 100),  # 100 ms up to 100 kHz
+    (100000.0, "", 10000),
+    (200000.0, "", 10000),  # 50 ms above 100 kHz (the fused decoder's latency target)
+    (200000.0, "&block_ms=100", 20000),  # an explicit block_ms wins
+    (1000.0, "&block_ms=30", 30),
+])
+def test_default_block_length_depends_on_the_rate(rate: float, query: str, samples: int) -> None:
+    from daq.base import default_block_ms
+
+    src = SimForceSource(f"sim://paper-table1?rate={rate:g}&realtime=false{query}")
+    assert src.block == samples
+    if not query:
+        assert src.block == round(default_block_ms(rate) * 1e-3 * rate)

@@ -186,3 +186,26 @@ def test_leak_bounds_the_drift_of_a_biased_channel() -> None:
     _assert_same(_streamed(biased, [777, 1, 30_000], leak_hz=0.1), leaky)
     # Off by default: the paper's case is unaffected by a leak that is not asked for.
     assert StreamDecoder(MODEL, 1000.0, attitude="integrate").integrator.lam == 1.0  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("attitude", ["integrate", "fused"])
+def test_ground_frame_outputs_are_the_body_frame_ones_rotated(attitude: str) -> None:
+    """a = R(q) f + g and e = R(q) alpha_b sample by sample, R from each sample's own
+    quaternion by the textbook matrix (not the decoder's rotation kernel), to 1e-12;
+    and a and e come sample-major (n, 3), as the wire and the view read them."""
+    forces = _forces("sustained-rotation", 1.0)
+    dec = StreamDecoder(MODEL, 1000.0, attitude=attitude)
+    parts = [dec.push(forces[i:i + 300]) for i in range(0, len(forces), 300)] + [dec.flush()]
+    for part in parts[:-1]:
+        assert part.acc.flags.c_contiguous and part.eps.flags.c_contiguous
+    res = DecodeResult.concatenate(parts)
+    q = res.quat / np.linalg.norm(res.quat, axis=1)[:, None]
+    x, y, z, w = q.T
+    r = np.empty((len(res), 3, 3))
+    r[:, 0] = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], 1)
+    r[:, 1] = np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], 1)
+    r[:, 2] = np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1)
+    acc = np.einsum("nij,nj->ni", r, res.specific_force) + MODEL.g
+    eps = np.einsum("nij,nj->ni", r, res.eps_body)
+    assert relative_difference(res.acc, acc) <= 1e-12
+    assert relative_difference(res.eps, eps) <= 1e-12
