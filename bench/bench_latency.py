@@ -37,12 +37,24 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_soak import _children, _free_ports, _sample
+
+
+def _block_ms(rate: float, block_ms: float | None) -> float:
+    """`block_ms`, or the sources' default for the rate (imported only then: this
+    script also runs against older checkouts, PYTHONPATH=..., with an explicit one)."""
+    if block_ms is not None:
+        return block_ms
+    from daq.base import default_block_ms
+
+    return default_block_ms(rate)
 
 
 def make_recording(rate: float, seconds: float, block_ms: float | None, out: Path) -> Path:
@@ -170,9 +182,7 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float | None, 
             compression: str, tmp: Path, cache: Path, attitude: str | None,
             chunk_mb: float | None
             ) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
-    from daq.base import default_block_ms
-
-    ms = default_block_ms(rate) if block_ms is None else block_ms
+    ms = _block_ms(rate, block_ms)
     src_dir = cache / f"src-{rate:g}Hz-{loop_s:g}s-{ms:g}ms"
     t0 = time.monotonic()
     recording = make_recording(rate, loop_s, block_ms, src_dir)
@@ -232,6 +242,96 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float | None, 
     return stats, cpu, proc.returncode
 
 
+class _Timed:
+    """A compiled call with its process time summed (the part of a block in numba)."""
+
+    def __init__(self, fn: Callable[..., Any]) -> None:
+        self.fn, self.seconds = fn, 0.0
+
+    def __call__(self, *a: Any) -> Any:
+        t0 = time.process_time()
+        try:
+            return self.fn(*a)
+        finally:
+            self.seconds += time.process_time() - t0
+
+
+def block_cpu(rate: float, block_ms: float | None, blocks: int, reps: int) -> None:
+    """CPU (process time) per block of `DecodeService.handle` plus encoding what it
+    returns (as the service's publisher does), fused and integrate interleaved block by
+    block, and the part of it in the compiled kernels; medians over the blocks after
+    the first 3. `blocks` blocks of the simulated sensor (DC, no IMU, as the latency
+    runs) are decoded `reps` times over (the headers go on counting)."""
+    from config import daemon
+    from daq.sim import SimForceSource
+    from sixaxis.decode import DecodeService
+    from wire import codec
+    from wire.messages import ForceBlock, Header
+
+    ms = _block_ms(rate, block_ms)
+    src = SimForceSource(f"sim://paper-table1?rate={rate:g}&realtime=false&ac=false"
+                         f"&block_ms={ms:g}&duration={blocks * ms / 1e3:g}")
+    src.start()
+    raw: list[ForceBlock] = []
+    try:
+        while True:
+            try:
+                ev = src.read(1.0)
+            except EOFError:
+                break
+            if isinstance(ev, ForceBlock):
+                raw.append(ev)
+    finally:
+        src.close()
+    n = len(raw[0].volts)
+    services = {}
+    for att in ("fused", "integrate"):
+        cfg = daemon.load(None)
+        cfg.acquire.imu = ""
+        cfg.decoder.attitude = att
+        services[att] = DecodeService(cfg)
+        services[att].warm_up(rate)
+    cpu: dict[str, list[float]] = {a: [] for a in services}
+    kern: dict[str, list[float]] = {a: [] for a in services}
+    timers: dict[str, list[_Timed]] = {a: [] for a in services}
+    k = 0
+    for _ in range(reps):
+        for b in raw:
+            h = b.header
+            blk = ForceBlock(header=Header(seq=k, first_sample=k * n, rate_hz=h.rate_hz,
+                                           utc_ns=h.utc_ns + round(k * ms * 1e6),
+                                           mono_ns=h.mono_ns + round(k * ms * 1e6),
+                                           source=h.source),
+                             volts=b.volts, scale_n_per_v=b.scale_n_per_v,
+                             offset_v=b.offset_v, saturated=b.saturated)
+            for att, svc in services.items():
+                spent = sum(t.seconds for t in timers[att])
+                t0 = time.process_time()
+                for m in svc.handle(blk):
+                    codec.encode(m)
+                cpu[att].append(time.process_time() - t0)
+                if svc.stream is not None and not timers[att]:  # after the first block
+                    st: Any = svc.stream
+                    integ: Any = st.integrator
+                    name = "_fused" if getattr(integ, "_fused", None) is not None else "_block"
+                    setattr(integ, name, _Timed(getattr(integ, name)))
+                    timers[att].append(getattr(integ, name))
+                    if st._rotate_pairs is not None:
+                        st._rotate_pairs = _Timed(st._rotate_pairs)
+                        timers[att].append(st._rotate_pairs)
+                    spent = 0.0
+                kern[att].append(sum(t.seconds for t in timers[att]) - spent)
+            k += 1
+    med = {a: 1e3 * float(np.median(v[3:])) for a, v in cpu.items()}
+    kmed = {a: 1e3 * float(np.median(v[3:])) for a, v in kern.items()}
+    print(f"CPU per block of {n} samples ({ms:g} ms at {rate / 1000:g} kHz), median of "
+          f"{len(cpu['fused']) - 3} blocks: fused {med['fused']:.2f} ms (kernels "
+          f"{kmed['fused']:.2f}, the rest {med['fused'] - kmed['fused']:.2f}), integrate "
+          f"{med['integrate']:.2f} ms (kernels {kmed['integrate']:.2f}, the rest "
+          f"{med['integrate'] - kmed['integrate']:.2f}); fused / integrate "
+          f"{med['fused'] / med['integrate']:.2f}", flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawTextHelpFormatter)
@@ -250,7 +350,16 @@ def main() -> int:
                     help="decoder.attitude (default: the daemon's, fused)")
     ap.add_argument("--cache", type=Path, default=None,
                     help="keep the replayed recordings here between runs")
+    ap.add_argument("--block-cpu", action="store_true",
+                    help="instead: CPU per block of the decode service, in this process "
+                    "(fused and integrate, the kernels apart), --blocks blocks --reps times")
+    ap.add_argument("--blocks", type=int, default=20)
+    ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
+    if args.block_cpu:
+        for rate in args.rates:
+            block_cpu(rate, args.block_ms, args.blocks, args.reps)
+        return 0
     env_note = os.environ.get("OPENBLAS_NUM_THREADS", "unset (the CLI pins 1)")
     blocks = ("the source's default (100 ms, 50 ms above 100 kHz)" if args.block_ms is None
               else f"{args.block_ms:g} ms")
