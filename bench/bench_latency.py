@@ -37,11 +37,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from wire.messages import ForceBlock
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_soak import _children, _free_ports, _sample
@@ -57,6 +59,27 @@ def _block_ms(rate: float, block_ms: float | None) -> float:
     return default_block_ms(rate)
 
 
+def _sim_blocks(rate: float, seconds: float, block_ms: float | None) -> Iterator[ForceBlock]:
+    """The force blocks of `seconds` of the simulated sensor (DC, not paced); no
+    block_ms: the source's default for the rate (daq.base.default_block_ms)."""
+    from daq.sim import SimForceSource
+
+    blocks = "" if block_ms is None else f"&block_ms={block_ms:g}"
+    src = SimForceSource(f"sim://paper-table1?rate={rate:g}&realtime=false&ac=false"
+                         f"{blocks}&duration={seconds:g}")
+    src.start()
+    try:
+        while True:
+            try:
+                ev = src.read(1.0)
+            except EOFError:
+                return
+            if isinstance(ev, ForceBlock):
+                yield ev
+    finally:
+        src.close()
+
+
 def make_recording(rate: float, seconds: float, block_ms: float | None, out: Path) -> Path:
     """`seconds` of the simulated sensor's raw/forces, recorded as the daemon would.
 
@@ -65,31 +88,16 @@ def make_recording(rate: float, seconds: float, block_ms: float | None, out: Pat
     done = sorted(out.glob("sixaxis-*.mcap")) if out.is_dir() else []
     if done:
         return done[0]
-    from daq.sim import SimForceSource
     from recording.writer import Recorder
     from wire import codec
 
-    # No block_ms: the source's default for the rate (daq.base.default_block_ms).
-    blocks = "" if block_ms is None else f"&block_ms={block_ms:g}"
-    src = SimForceSource(f"sim://paper-table1?rate={rate:g}&realtime=false&ac=false"
-                         f"{blocks}&duration={seconds:g}")
-    src.start()
     rec = Recorder(out, compression="lz4")
-    seq = 0
     try:
-        while True:
-            try:
-                ev = src.read(1.0)
-            except EOFError:
-                break
-            if ev is None or not hasattr(ev, "volts"):
-                continue
+        for seq, ev in enumerate(_sim_blocks(rate, seconds, block_ms)):
             ev.header.seq = seq
             rec.write(ev.TOPIC, codec.encode(ev), ev.header.utc_ns, ev.header.utc_ns, seq)
-            seq += 1
     finally:
         rec.close()
-        src.close()
     return rec.files[0]
 
 
@@ -263,26 +271,12 @@ def block_cpu(rate: float, block_ms: float | None, blocks: int, reps: int) -> No
     the first 3. `blocks` blocks of the simulated sensor (DC, no IMU, as the latency
     runs) are decoded `reps` times over (the headers go on counting)."""
     from config import daemon
-    from daq.sim import SimForceSource
     from sixaxis.decode import DecodeService
     from wire import codec
-    from wire.messages import ForceBlock, Header
+    from wire.messages import Header
 
     ms = _block_ms(rate, block_ms)
-    src = SimForceSource(f"sim://paper-table1?rate={rate:g}&realtime=false&ac=false"
-                         f"&block_ms={ms:g}&duration={blocks * ms / 1e3:g}")
-    src.start()
-    raw: list[ForceBlock] = []
-    try:
-        while True:
-            try:
-                ev = src.read(1.0)
-            except EOFError:
-                break
-            if isinstance(ev, ForceBlock):
-                raw.append(ev)
-    finally:
-        src.close()
+    raw = list(_sim_blocks(rate, blocks * ms / 1e3, ms))
     n = len(raw[0].volts)
     services = {}
     for att in ("fused", "integrate"):
