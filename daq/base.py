@@ -24,9 +24,9 @@ ForceEvent = ForceBlock | Gap | Status
 
 # Block length of the sources with a `block_ms` option (sim, nidaqmx) when the URL gives
 # none: 100 ms, and 50 ms above 100 kHz. A block is decoded as a whole before any of it
-# is published, so its latency grows with its samples: 20,000 (100 ms at 200 kHz) take
-# the fused decoder past the 50 ms target on a loaded 2-core machine, 10,000 do not
-# (BENCHMARKS.md, "Latency and CPU of the whole daemon"). An explicit block_ms wins.
+# is published, so its latency grows with its samples: at 200 kHz with the fused decoder
+# 10,000 instead of 20,000 halve the typical latency (BENCHMARKS.md, "Latency and CPU of
+# the whole daemon"). An explicit block_ms wins.
 BLOCK_MS = 100.0
 FAST_BLOCK_MS = 50.0
 FAST_RATE_HZ = 100_000.0
