@@ -1,9 +1,10 @@
 """Latency and CPU of the whole daemon (`sixaxis run`) on the replay source.
 
 For each rate: a recording of the simulated sensor is made once (as fast as the
-simulator goes, not paced), then `sixaxis run` plays it with `acquire.daq =
-replay://FILE?speed=1&loop=true` (paced as acquired, so the simulator's physics is not
-what is measured), decodes and records for `--warmup + --seconds`. Afterwards the
+simulator goes, not paced; blocks of `--block-ms`, by default the source's own default
+for the rate: 100 ms up to 100 kHz, 50 ms above), then `sixaxis run` plays it with
+`acquire.daq = replay://FILE?speed=1&loop=true` (paced as acquired, so the simulator's
+physics is not what is measured), decodes and records for `--warmup + --seconds`. Afterwards the
 daemon's own recording is read back; every message carries `header.publish_mono_ns`
 (docs/messages.md 3.1), and the recorder stamps its receive time as the MCAP log_time:
 
@@ -36,15 +37,50 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from wire.messages import ForceBlock
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_soak import _children, _free_ports, _sample
 
 
-def make_recording(rate: float, seconds: float, block_ms: float, out: Path) -> Path:
+def _block_ms(rate: float, block_ms: float | None) -> float:
+    """`block_ms`, or the sources' default for the rate (imported only then: this
+    script also runs against older checkouts, PYTHONPATH=..., with an explicit one)."""
+    if block_ms is not None:
+        return block_ms
+    from daq.base import default_block_ms
+
+    return default_block_ms(rate)
+
+
+def _sim_blocks(rate: float, seconds: float, block_ms: float | None) -> Iterator[ForceBlock]:
+    """The force blocks of `seconds` of the simulated sensor (DC, not paced); no
+    block_ms: the source's default for the rate (daq.base.default_block_ms)."""
+    from daq.sim import SimForceSource
+
+    blocks = "" if block_ms is None else f"&block_ms={block_ms:g}"
+    src = SimForceSource(f"sim://paper-table1?rate={rate:g}&realtime=false&ac=false"
+                         f"{blocks}&duration={seconds:g}")
+    src.start()
+    try:
+        while True:
+            try:
+                ev = src.read(1.0)
+            except EOFError:
+                return
+            if isinstance(ev, ForceBlock):
+                yield ev
+    finally:
+        src.close()
+
+
+def make_recording(rate: float, seconds: float, block_ms: float | None, out: Path) -> Path:
     """`seconds` of the simulated sensor's raw/forces, recorded as the daemon would.
 
     Reused when `out` already holds one (the simulator takes about a minute for 10 s at
@@ -52,29 +88,16 @@ def make_recording(rate: float, seconds: float, block_ms: float, out: Path) -> P
     done = sorted(out.glob("sixaxis-*.mcap")) if out.is_dir() else []
     if done:
         return done[0]
-    from daq.sim import SimForceSource
     from recording.writer import Recorder
     from wire import codec
 
-    src = SimForceSource(f"sim://paper-table1?rate={rate:g}&realtime=false&ac=false"
-                         f"&block_ms={block_ms:g}&duration={seconds:g}")
-    src.start()
     rec = Recorder(out, compression="lz4")
-    seq = 0
     try:
-        while True:
-            try:
-                ev = src.read(1.0)
-            except EOFError:
-                break
-            if ev is None or not hasattr(ev, "volts"):
-                continue
+        for seq, ev in enumerate(_sim_blocks(rate, seconds, block_ms)):
             ev.header.seq = seq
             rec.write(ev.TOPIC, codec.encode(ev), ev.header.utc_ns, ev.header.utc_ns, seq)
-            seq += 1
     finally:
         rec.close()
-        src.close()
     return rec.files[0]
 
 
@@ -163,11 +186,12 @@ def _wait_for_children(proc: subprocess.Popen[str], names: set[str],
     return kids
 
 
-def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s: float,
+def run_one(rate: float, seconds: float, warmup: float, block_ms: float | None, loop_s: float,
             compression: str, tmp: Path, cache: Path, attitude: str | None,
             chunk_mb: float | None
             ) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
-    src_dir = cache / f"src-{rate:g}Hz-{loop_s:g}s-{block_ms:g}ms"
+    ms = _block_ms(rate, block_ms)
+    src_dir = cache / f"src-{rate:g}Hz-{loop_s:g}s-{ms:g}ms"
     t0 = time.monotonic()
     recording = make_recording(rate, loop_s, block_ms, src_dir)
     print(f"  recording of {loop_s:g} s at {rate:g} Hz ready in {time.monotonic() - t0:.1f} s",
@@ -226,6 +250,82 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float, loop_s:
     return stats, cpu, proc.returncode
 
 
+class _Timed:
+    """A compiled call with its process time summed (the part of a block in numba)."""
+
+    def __init__(self, fn: Callable[..., Any]) -> None:
+        self.fn, self.seconds = fn, 0.0
+
+    def __call__(self, *a: Any) -> Any:
+        t0 = time.process_time()
+        try:
+            return self.fn(*a)
+        finally:
+            self.seconds += time.process_time() - t0
+
+
+def block_cpu(rate: float, block_ms: float | None, blocks: int, reps: int) -> None:
+    """CPU (process time) per block of `DecodeService.handle` plus encoding what it
+    returns (as the service's publisher does), fused and integrate interleaved block by
+    block, and the part of it in the compiled kernels; medians over the blocks after
+    the first 3. `blocks` blocks of the simulated sensor (DC, no IMU, as the latency
+    runs) are decoded `reps` times over (the headers go on counting)."""
+    from config import daemon
+    from sixaxis.decode import DecodeService
+    from wire import codec
+    from wire.messages import Header
+
+    ms = _block_ms(rate, block_ms)
+    raw = list(_sim_blocks(rate, blocks * ms / 1e3, ms))
+    n = len(raw[0].volts)
+    services = {}
+    for att in ("fused", "integrate"):
+        cfg = daemon.load(None)
+        cfg.acquire.imu = ""
+        cfg.decoder.attitude = att
+        services[att] = DecodeService(cfg)
+        services[att].warm_up(rate)
+    cpu: dict[str, list[float]] = {a: [] for a in services}
+    kern: dict[str, list[float]] = {a: [] for a in services}
+    timers: dict[str, list[_Timed]] = {a: [] for a in services}
+    k = 0
+    for _ in range(reps):
+        for b in raw:
+            h = b.header
+            blk = ForceBlock(header=Header(seq=k, first_sample=k * n, rate_hz=h.rate_hz,
+                                           utc_ns=h.utc_ns + round(k * ms * 1e6),
+                                           mono_ns=h.mono_ns + round(k * ms * 1e6),
+                                           source=h.source),
+                             volts=b.volts, scale_n_per_v=b.scale_n_per_v,
+                             offset_v=b.offset_v, saturated=b.saturated)
+            for att, svc in services.items():
+                spent = sum(t.seconds for t in timers[att])
+                t0 = time.process_time()
+                for m in svc.handle(blk):
+                    codec.encode(m)
+                cpu[att].append(time.process_time() - t0)
+                if svc.stream is not None and not timers[att]:  # after the first block
+                    st: Any = svc.stream
+                    integ: Any = st.integrator
+                    name = "_fused" if getattr(integ, "_fused", None) is not None else "_block"
+                    setattr(integ, name, _Timed(getattr(integ, name)))
+                    timers[att].append(getattr(integ, name))
+                    if st._rotate_pairs is not None:
+                        st._rotate_pairs = _Timed(st._rotate_pairs)
+                        timers[att].append(st._rotate_pairs)
+                    spent = 0.0
+                kern[att].append(sum(t.seconds for t in timers[att]) - spent)
+            k += 1
+    med = {a: 1e3 * float(np.median(v[3:])) for a, v in cpu.items()}
+    kmed = {a: 1e3 * float(np.median(v[3:])) for a, v in kern.items()}
+    print(f"CPU per block of {n} samples ({ms:g} ms at {rate / 1000:g} kHz), median of "
+          f"{len(cpu['fused']) - 3} blocks: fused {med['fused']:.2f} ms (kernels "
+          f"{kmed['fused']:.2f}, the rest {med['fused'] - kmed['fused']:.2f}), integrate "
+          f"{med['integrate']:.2f} ms (kernels {kmed['integrate']:.2f}, the rest "
+          f"{med['integrate'] - kmed['integrate']:.2f}); fused / integrate "
+          f"{med['fused'] / med['integrate']:.2f}", flush=True)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawTextHelpFormatter)
@@ -233,7 +333,9 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=60.0, help="measured time per rate")
     ap.add_argument("--warmup", type=float, default=12.0,
                     help="seconds after the acquisition started before measuring")
-    ap.add_argument("--block-ms", type=float, default=100.0)
+    ap.add_argument("--block-ms", type=float, default=None,
+                    help="block length of the simulated DAQ, ms (default: the source's "
+                    "default for the rate, 100 ms up to 100 kHz and 50 ms above)")
     ap.add_argument("--loop-s", type=float, default=10.0,
                     help="length of the recording that is replayed in a loop")
     ap.add_argument("--compression", default="zstd", help="recorder.compression")
@@ -242,9 +344,20 @@ def main() -> int:
                     help="decoder.attitude (default: the daemon's, fused)")
     ap.add_argument("--cache", type=Path, default=None,
                     help="keep the replayed recordings here between runs")
+    ap.add_argument("--block-cpu", action="store_true",
+                    help="instead: CPU per block of the decode service, in this process "
+                    "(fused and integrate, the kernels apart), --blocks blocks --reps times")
+    ap.add_argument("--blocks", type=int, default=20)
+    ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
+    if args.block_cpu:
+        for rate in args.rates:
+            block_cpu(rate, args.block_ms, args.blocks, args.reps)
+        return 0
     env_note = os.environ.get("OPENBLAS_NUM_THREADS", "unset (the CLI pins 1)")
-    print(f"latency: replay source paced at speed 1, blocks of {args.block_ms:g} ms, "
+    blocks = ("the source's default (100 ms, 50 ms above 100 kHz)" if args.block_ms is None
+              else f"{args.block_ms:g} ms")
+    print(f"latency: replay source paced at speed 1, blocks of {blocks}, "
           f"{args.seconds:g} s measured after {args.warmup:g} s, recorder "
           f"{args.compression}, attitude {args.attitude or 'default (fused)'}, "
           f"OPENBLAS_NUM_THREADS {env_note}; ms as p50 / p99 / max")
