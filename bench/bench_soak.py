@@ -53,6 +53,14 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
+def theil_sen(t: list[float], y: list[float]) -> float:
+    """Median of the pairwise slopes: a trend that a few outliers (a chunk buffer held
+    at one sample, a burst of allocations) cannot move, unlike a least-squares line."""
+    slopes = [(y[j] - y[i]) / (t[j] - t[i])
+              for i in range(len(t)) for j in range(i + 1, len(t)) if t[j] > t[i]]
+    return statistics.median(slopes) if slopes else 0.0
+
+
 def _children(pid: int) -> dict[int, str]:
     """pid -> subcommand of the direct children of `pid`."""
     out = {}
@@ -78,6 +86,20 @@ def _sample(pid: int) -> tuple[float, float]:
     return rss, cpu
 
 
+def _smaps(pid: int) -> dict[str, int]:
+    """kB fields of /proc/PID/smaps_rollup (Rss, Anonymous, ...): where the RSS is."""
+    out = {}
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()[1:]:
+            key, _, rest = line.partition(":")
+            parts = rest.split()
+            if parts and parts[0].isdigit():
+                out[key] = int(parts[0])
+    except OSError:
+        pass
+    return out
+
+
 def _fds(pid: int) -> int:
     try:
         return len(os.listdir(f"/proc/{pid}/fd"))
@@ -91,9 +113,9 @@ class FileScanner:
     def __init__(self, directory: Path) -> None:
         self.directory = directory
         self.done: set[Path] = set()
-        self.samples = {"raw/forces": 0, "decoded": 0}
+        self.samples = {"raw/forces": 0, "raw/imu": 0, "decoded": 0}
         self.next: dict[str, int] = {}
-        self.holes = {"raw/forces": 0, "decoded": 0}  # samples missing inside the stream
+        self.holes = {"raw/forces": 0, "raw/imu": 0, "decoded": 0}  # missing inside a stream
         self.files = 0
         self.status: dict[str, dict[str, int]] = {}  # newest counters per component
 
@@ -144,7 +166,10 @@ def main() -> int:
     ap.add_argument("--max-wall", type=float, default=900.0,
                     help="replay: stop after this many seconds of wall time anyway")
     ap.add_argument("--seconds", type=float, default=300.0, help="sim: duration")
-    ap.add_argument("--rate", type=float, default=20000.0, help="sim: DAQ sample rate, Hz")
+    ap.add_argument("--rate", type=float, default=1000.0,
+                    help="sim: DAQ sample rate, Hz (the daemon's default: 1000)")
+    ap.add_argument("--rotate-minutes", type=float, default=10.0,
+                    help="sim: recorder.rotate_minutes (the daemon's default: 60)")
     ap.add_argument("--every", type=float, default=10.0, help="sampling period, s")
     ap.add_argument("--warmup", type=float, default=30.0, help="seconds before the baseline")
     ap.add_argument("--json", type=Path, default=None, help="write the series here")
@@ -165,10 +190,11 @@ def main() -> int:
         imu = ""
         extra = f"rotate_mb = {args.rotate_mb:g}\nkeep_gb = {args.keep_gb:g}\n"
     else:
+        # The daemon's default sources (config.daemon.AcquireSection) at --rate.
         wall = args.seconds
-        daq = f"sim://paper-table1?rate={args.rate:g}&ac=false&block_ms=50"
+        daq = f"sim://paper-table1?rate={args.rate:g}&ac=false"
         imu = "sim://paper-table1?rate=200"
-        extra = "rotate_minutes = 1.0\n"
+        extra = f"rotate_minutes = {args.rotate_minutes:g}\n"
     cfg = tmp / "daemon.toml"
     cfg.write_text(
         f'[acquire]\ndaq = "{daq}"\nimu = "{imu}"\nendpoint = "tcp://127.0.0.1:{p1}"\n'
@@ -183,6 +209,7 @@ def main() -> int:
                            text=True, cwd=tmp)
     scanner = FileScanner(rec)
     series: dict[str, list[tuple[float, float, float, int]]] = {}
+    smaps: dict[str, list[tuple[float, dict[str, int]]]] = {}
     counters: dict[str, dict[str, int]] = {}
     target = args.hours * 3600 * 1000  # samples of 1 kHz data
     try:
@@ -195,7 +222,9 @@ def main() -> int:
             time.sleep(0.5)
         kids = {run.pid: "run", **kids}
         series = {name: [] for name in kids.values()}
+        smaps = {name: [] for name in kids.values()}
         t0 = time.monotonic()
+        last_dump = t0
         while time.monotonic() - t0 < wall and run.poll() is None:
             if (args.mode == "replay"
                     and scanner.status.get("acquire", {}).get("force_samples", 0) >= target):
@@ -207,8 +236,13 @@ def main() -> int:
                 except OSError:
                     continue
                 series[name].append((now, rss, cpu, _fds(pid)))
-            if args.mode == "replay":
-                scanner.scan()
+                smaps[name].append((now, _smaps(pid)))
+            scanner.scan()
+            if args.json is not None and time.monotonic() - last_dump > 60:
+                last_dump = time.monotonic()  # a partial series survives a killed run
+                args.json.write_text(json.dumps({"series": series, "smaps": smaps}))
+                print(f"  {now:.0f} s: " + ", ".join(
+                    f"{n} {r[-1][1]:.1f} MB" for n, r in series.items() if r), flush=True)
             time.sleep(args.every)
         elapsed = time.monotonic() - t0
     finally:
@@ -218,10 +252,9 @@ def main() -> int:
         except subprocess.TimeoutExpired:
             run.kill()
             out, _ = run.communicate()
-    if args.mode == "replay":
-        scanner.scan(final=True)
-        # The final status of each service (written into the recording at the stop).
-        counters = scanner.status
+    scanner.scan(final=True)
+    # The final status of each service (written into the recording at the stop).
+    counters = scanner.status
 
     if args.mode == "replay":
         data_h = counters.get("acquire", {}).get("force_samples", 0) / 1000.0 / 3600.0
@@ -233,49 +266,54 @@ def main() -> int:
         print(f"soak (sim): {elapsed:.0f} s at {args.rate:g} Hz x 12 channels (+ IMU 200 Hz), "
               f"sampled every {args.every:g} s, baseline after {args.warmup:g} s")
     print("| process | RSS at baseline MB | RSS at end MB | end / baseline | fitted slope "
-          "MB/h of wall time | fitted growth over the run | RSS min / max after baseline "
-          "| fds at baseline / end | median CPU % of a core |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "MB/h of wall time | fitted growth over the run | Theil-Sen growth over the run "
+          "| RSS min / max after baseline | fds at baseline / end | median CPU % of a core |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, rows in series.items():
         base = [r for r in rows if r[0] >= args.warmup]
         if len(base) < 3:
-            print(f"| {name} | (too few samples) | | | | | | | |")
+            print(f"| {name} | (too few samples) | | | | | | | | |")
             continue
         (ta, ra, _, fa), (tb, rb, _, fb) = base[0], base[-1]
         # Least-squares line through every sample after the baseline: a trend, where two
         # end points would show the noise of the allocator's high-water marks.
         fit = statistics.linear_regression([r[0] for r in base], [r[1] for r in base])
         fitted_growth = fit.slope * (tb - ta) / (fit.intercept + fit.slope * ta)
+        ts = theil_sen([r[0] for r in base], [r[1] for r in base])
         cpu = [100 * (b[2] - a[2]) / (b[0] - a[0]) for a, b in itertools.pairwise(base)]
         rss = [r[1] for r in base]
+        ts_growth = ts * (tb - ta) / statistics.median(rss)
         print(f"| {name} | {ra:.1f} | {rb:.1f} | {rb / ra:.3f} | {fit.slope * 3600:+.2f} "
-              f"| {100 * fitted_growth:+.2f} % | {min(rss):.1f} / {max(rss):.1f} "
+              f"| {100 * fitted_growth:+.2f} % | {100 * ts_growth:+.2f} % "
+              f"| {min(rss):.1f} / {max(rss):.1f} "
               f"| {fa} / {fb} | {statistics.median(cpu):.0f} |")
+    acq = counters.get("acquire", {})
+    r = counters.get("recorder", {})
+    print(f"samples in (the acquisition's final status): "
+          f"{acq.get('force_samples', '?')} force samples in "
+          f"{acq.get('force_blocks', '?')} blocks, {acq.get('imu_samples', '?')} IMU samples"
+          + (f", {acq.get('daq.loops', '?')} passes of the recording"
+             if args.mode == "replay" else ""))
+    print(f"samples out (recordings, {scanner.files} files scanned, the oldest deleted by "
+          f"retention only after their scan): raw/forces {scanner.samples['raw/forces']} "
+          f"(holes {scanner.holes['raw/forces']}), decoded {scanner.samples['decoded']} "
+          f"(holes {scanner.holes['decoded']}), raw/imu {scanner.samples['raw/imu']} "
+          f"(holes {scanner.holes['raw/imu']})")
+    print(f"recorder: received {r.get('received', '?')}, dropped {r.get('dropped', '?')}, "
+          f"missed upstream {r.get('missed_upstream', '?')}, files {r.get('files', '?')}, "
+          f"deleted by retention {r.get('deleted', '?')}")
+    written = r.get("files")
+    if isinstance(written, int) and written > scanner.files:
+        # retention outran the scan (a fast replay, small keep_gb): those files' samples
+        # show as holes above although the recorder wrote them; rerun with a larger
+        # --keep-gb to see every file
+        print(f"WARNING: {written - scanner.files} of {written} files were deleted by "
+              f"retention before the scan reached them: the holes above include their "
+              f"samples (use a larger --keep-gb)")
+    dec = counters.get("decoder", {})
+    lost = {k: v for k, v in dec.items() if "lost" in k or "missed" in k}
+    print(f"decoder (final status): {lost}")
     if args.mode == "replay":
-        acq = counters.get("acquire", {})
-        r = counters.get("recorder", {})
-        print(f"samples in (the acquisition's final status): "
-              f"{acq.get('force_samples', '?')} force samples in "
-              f"{acq.get('force_blocks', '?')} blocks, {acq.get('daq.loops', '?')} passes of "
-              f"the recording")
-        print(f"samples out (recordings, {scanner.files} files scanned, the oldest deleted by "
-              f"retention only after their scan): raw/forces {scanner.samples['raw/forces']} "
-              f"(holes {scanner.holes['raw/forces']}), decoded {scanner.samples['decoded']} "
-              f"(holes {scanner.holes['decoded']})")
-        print(f"recorder: received {r.get('received', '?')}, dropped {r.get('dropped', '?')}, "
-              f"missed upstream {r.get('missed_upstream', '?')}, files {r.get('files', '?')}, "
-              f"deleted by retention {r.get('deleted', '?')}")
-        written = r.get("files")
-        if isinstance(written, int) and written > scanner.files:
-            # retention outran the scan (a fast replay, small keep_gb): those files' samples
-            # show as holes above although the recorder wrote them; rerun with a larger
-            # --keep-gb to see every file
-            print(f"WARNING: {written - scanner.files} of {written} files were deleted by "
-                  f"retention before the scan reached them: the holes above include their "
-                  f"samples (use a larger --keep-gb)")
-        dec = counters.get("decoder", {})
-        lost = {k: v for k, v in dec.items() if "lost" in k or "missed" in k}
-        print(f"decoder (final status): {lost}")
         fs = acq.get("force_samples", 0)
         print(f"data: {fs / 3.6e6:.2f} h of 1 kHz data in {elapsed:.0f} s of wall time = "
               f"{fs / 1000 / max(elapsed, 1e-9):.0f} x real time")
@@ -287,7 +325,8 @@ def main() -> int:
 
         shutil.rmtree(tmp, ignore_errors=True)
     if args.json is not None:
-        args.json.write_text(json.dumps({"series": series, "counters": counters,
+        args.json.write_text(json.dumps({"series": series, "smaps": smaps,
+                                         "counters": counters,
                                          "samples": scanner.samples,
                                          "holes": scanner.holes}))
     return 0
