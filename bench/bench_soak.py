@@ -61,6 +61,65 @@ def theil_sen(t: list[float], y: list[float]) -> float:
     return statistics.median(slopes) if slopes else 0.0
 
 
+Row = tuple[float, float, float, int]  # (s since start, RSS MB, CPU s, open fds)
+
+
+def memory_figures(rows: list[Row], warmup: float, window: float) -> dict[str, float] | None:
+    """Growth figures of one process's series, warm-up excluded; None if too short.
+
+    Three ways, reported side by side because RSS moves by a few chunk buffers between
+    samples: the least-squares line; the Theil-Sen slope of every sample; and the
+    Theil-Sen slope of the floors (the minimum of each `window` seconds), i.e. what is
+    resident at the same phase, between the transient buffers. Each slope is shown as
+    growth over the run: slope x duration / median RSS.
+    """
+    base = [r for r in rows if r[0] >= warmup]
+    if len(base) < 3:
+        return None
+    t = [r[0] for r in base]
+    rss = [r[1] for r in base]
+    span = t[-1] - t[0]
+    med = statistics.median(rss)
+    fit = statistics.linear_regression(t, rss)
+    floors: dict[int, tuple[float, float]] = {}
+    for ti, ri in zip(t, rss, strict=True):
+        k = int((ti - t[0]) // window)
+        if k not in floors or ri < floors[k][1]:
+            floors[k] = (ti, ri)
+    ft = [v[0] for v in floors.values()]
+    fr = [v[1] for v in floors.values()]
+    cpu = [100 * (b[2] - a[2]) / (b[0] - a[0]) for a, b in itertools.pairwise(base)]
+    return {
+        "start_s": t[0], "end_s": t[-1], "rss_start": rss[0], "rss_end": rss[-1],
+        "floor_start": fr[0], "floor_end": fr[-1], "windows": len(fr),
+        "lsq_growth": fit.slope * span / med, "lsq_mb_h": fit.slope * 3600,
+        "ts_growth": theil_sen(t, rss) * span / med,
+        "ts_floor_growth": theil_sen(ft, fr) * span / med if len(fr) >= 3 else float("nan"),
+        "min": min(rss), "max": max(rss), "median": med,
+        "fds_start": base[0][3], "fds_end": base[-1][3],
+        "cpu_median": statistics.median(cpu),
+    }
+
+
+def print_memory_table(series: dict[str, list[Row]], warmup: float, window: float) -> None:
+    print(f"| process | RSS start / end MB (samples) | floor start / end MB (min of "
+          f"{window:g} s windows) | least-squares growth | Theil-Sen growth, all samples "
+          f"| Theil-Sen growth, floors | RSS min / max MB | fds start / end | median CPU % |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, rows in series.items():
+        m = memory_figures(rows, warmup, window)
+        if m is None:
+            print(f"| {name} | (too few samples) | | | | | | | |")
+            continue
+        print(f"| {name} | {m['rss_start']:.1f} / {m['rss_end']:.1f} "
+              f"| {m['floor_start']:.1f} / {m['floor_end']:.1f} ({m['windows']:.0f}) "
+              f"| {100 * m['lsq_growth']:+.2f} % | {100 * m['ts_growth']:+.2f} % "
+              f"| {100 * m['ts_floor_growth']:+.2f} % | {m['min']:.1f} / {m['max']:.1f} "
+              f"| {m['fds_start']:.0f} / {m['fds_end']:.0f} | {m['cpu_median']:.0f} |")
+    print(f"(from {warmup:g} s, the end of the warm-up, to the last sample; growth = slope x "
+          f"that duration / median RSS)")
+
+
 def _children(pid: int) -> dict[int, str]:
     """pid -> subcommand of the direct children of `pid`."""
     out = {}
@@ -172,9 +231,18 @@ def main() -> int:
                     help="sim: recorder.rotate_minutes (the daemon's default: 60)")
     ap.add_argument("--every", type=float, default=10.0, help="sampling period, s")
     ap.add_argument("--warmup", type=float, default=30.0, help="seconds before the baseline")
+    ap.add_argument("--window", type=float, default=60.0,
+                    help="seconds per window for the RSS floors (the minimum of each)")
+    ap.add_argument("--analyse", type=Path, default=None, metavar="JSON",
+                    help="only print the memory table of a series saved with --json")
     ap.add_argument("--json", type=Path, default=None, help="write the series here")
     ap.add_argument("--keep", action="store_true", help="keep the recordings (default: delete)")
     args = ap.parse_args()
+    if args.analyse is not None:
+        saved = json.loads(args.analyse.read_text())["series"]
+        print_memory_table({k: [tuple(r) for r in v] for k, v in saved.items()},
+                           args.warmup, args.window)
+        return 0
 
     tmp = Path(tempfile.mkdtemp(prefix="sixaxis-soak-"))
     p1, p2, p3 = _free_ports(3)
@@ -265,28 +333,7 @@ def main() -> int:
     else:
         print(f"soak (sim): {elapsed:.0f} s at {args.rate:g} Hz x 12 channels (+ IMU 200 Hz), "
               f"sampled every {args.every:g} s, baseline after {args.warmup:g} s")
-    print("| process | RSS at baseline MB | RSS at end MB | end / baseline | fitted slope "
-          "MB/h of wall time | fitted growth over the run | Theil-Sen growth over the run "
-          "| RSS min / max after baseline | fds at baseline / end | median CPU % of a core |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for name, rows in series.items():
-        base = [r for r in rows if r[0] >= args.warmup]
-        if len(base) < 3:
-            print(f"| {name} | (too few samples) | | | | | | | | |")
-            continue
-        (ta, ra, _, fa), (tb, rb, _, fb) = base[0], base[-1]
-        # Least-squares line through every sample after the baseline: a trend, where two
-        # end points would show the noise of the allocator's high-water marks.
-        fit = statistics.linear_regression([r[0] for r in base], [r[1] for r in base])
-        fitted_growth = fit.slope * (tb - ta) / (fit.intercept + fit.slope * ta)
-        ts = theil_sen([r[0] for r in base], [r[1] for r in base])
-        cpu = [100 * (b[2] - a[2]) / (b[0] - a[0]) for a, b in itertools.pairwise(base)]
-        rss = [r[1] for r in base]
-        ts_growth = ts * (tb - ta) / statistics.median(rss)
-        print(f"| {name} | {ra:.1f} | {rb:.1f} | {rb / ra:.3f} | {fit.slope * 3600:+.2f} "
-              f"| {100 * fitted_growth:+.2f} % | {100 * ts_growth:+.2f} % "
-              f"| {min(rss):.1f} / {max(rss):.1f} "
-              f"| {fa} / {fb} | {statistics.median(cpu):.0f} |")
+    print_memory_table(series, args.warmup, args.window)
     acq = counters.get("acquire", {})
     r = counters.get("recorder", {})
     print(f"samples in (the acquisition's final status): "

@@ -35,6 +35,7 @@ import mcap.writer as _mcap_writer
 import zstandard
 from mcap.writer import CompressionType, Writer
 
+from recording import heap
 from wire import codec
 
 log = logging.getLogger(__name__)
@@ -209,6 +210,7 @@ class Recorder:
         retry_min_s: float = 0.5,
         retry_max_s: float = 30.0,
         on_status: StatusCallback | None = None,
+        trim_heap: bool = True,
         opener: Opener = _open_exclusive,
         utc_clock: _Clock = time.time_ns,
         mono_clock: _Clock = time.monotonic_ns,
@@ -234,6 +236,10 @@ class Recorder:
         self.retry_min_ns = int(retry_min_s * 1e9)
         self.retry_max_ns = int(retry_max_s * 1e9)
         self.on_status = on_status
+        # After each chunk written, its buffers' pages go back to the OS (recording.heap):
+        # the RSS then stays flat instead of wandering by a few chunk sizes.
+        self.trim_heap = trim_heap
+        self.trims = 0  # malloc_trim calls made (0 where the C library has none)
         self._opener = opener
         self._utc = utc_clock
         self._mono = mono_clock
@@ -341,6 +347,9 @@ class Recorder:
         except OSError as exc:
             self._file = f
             self._fail(exc, self._mono())
+            return
+        del f  # the writer's summary (an index entry per chunk) is freed here ...
+        self._trim()  # ... and its pages returned
 
     def __enter__(self) -> Recorder:
         return self
@@ -455,8 +464,15 @@ class Recorder:
         self.counters.written += f.pending
         f.flushed += f.pending
         f.pending = 0
+        wrote = f.stream.tell() != f.good_bytes
         f.good_bytes = f.stream.tell()
         self.counters.bytes = self._closed_bytes + f.good_bytes
+        if wrote:
+            self._trim()  # a chunk was written: its buffers are free now
+
+    def _trim(self) -> None:
+        if self.trim_heap and heap.trim():
+            self.trims += 1
 
     def _fail(self, exc: OSError, now: int) -> None:
         f, self._file = self._file, None
