@@ -33,7 +33,7 @@ def _find_malloc_trim() -> _Trim | None:
         return None
     fn.argtypes = [ctypes.c_size_t]
     fn.restype = ctypes.c_int
-    return fn  # type: ignore[no-any-return]
+    return fn
 
 
 _malloc_trim: _Trim | None = _find_malloc_trim()
