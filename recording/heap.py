@@ -7,10 +7,17 @@ risen to their size (it does, after the first such buffer is freed), and freed h
 memory stays resident until the top of the heap is free: the process's RSS then wanders
 by a few chunk sizes with what happens to sit above them (BENCHMARKS.md, "Soak").
 
-`trim()` (glibc's `malloc_trim(0)`: every arena, free pages inside the heaps included)
-returns those pages; the recorder calls it after each chunk it writes, when the chunk's
-buffers are free. Elsewhere (musl, macOS, Windows) there is no such call: `trim()` is
-then a no-op that says so by returning False, and nothing else changes.
+Two remedies, both used by the recorder process:
+
+- `pin_mmap_threshold()` (glibc's `mallopt(M_MMAP_THRESHOLD)`, once at the start) fixes
+  the threshold, which also stops its dynamic rise: every buffer above it is its own
+  mapping, unmapped when freed, so chunk buffers never enter (and fragment) the heap;
+- `trim()` (glibc's `malloc_trim(0)`: every arena, free pages inside the heaps included)
+  returns what free pages the heaps still hold; the recorder calls it after each chunk
+  it writes, when the chunk's buffers are free (about 0.02 ms a call).
+
+Elsewhere (musl, macOS, Windows) there are no such calls: both are then no-ops that say
+so by returning False, and nothing else changes.
 """
 
 from __future__ import annotations
@@ -19,29 +26,62 @@ import ctypes
 import ctypes.util
 import logging
 from collections.abc import Callable
+from typing import Any
 
 log = logging.getLogger(__name__)
 
 _Trim = Callable[[int], int]
 
+M_MMAP_THRESHOLD = -3  # glibc's malloc.h
+MMAP_THRESHOLD = 256 * 1024  # glibc's dynamic threshold starts at 128 KB and rises to 32 MB
 
-def _find_malloc_trim() -> _Trim | None:
+
+def _libc_function(name: str) -> Any:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
-        fn = libc.malloc_trim  # AttributeError where the C library has none
+        return getattr(libc, name)  # AttributeError where the C library has none
     except (OSError, AttributeError):
+        return None
+
+
+def _find_malloc_trim() -> _Trim | None:
+    fn = _libc_function("malloc_trim")
+    if fn is None:
         return None
     fn.argtypes = [ctypes.c_size_t]
     fn.restype = ctypes.c_int
     return fn
 
 
+def _find_mallopt() -> Callable[[int, int], int] | None:
+    fn = _libc_function("mallopt")
+    if fn is None or _malloc_trim is None:  # the option numbers are glibc's
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
 _malloc_trim: _Trim | None = _find_malloc_trim()
+_mallopt: Callable[[int, int], int] | None = _find_mallopt()
 
 
 def available() -> bool:
     """Whether this C library can give freed heap memory back (glibc)."""
     return _malloc_trim is not None
+
+
+def pin_mmap_threshold(nbytes: int = MMAP_THRESHOLD) -> bool:
+    """Serve every allocation above `nbytes` by its own mapping, for the whole process:
+    freed, it is unmapped at once. True when set (glibc), False where unsupported."""
+    fn = _mallopt
+    if fn is None:
+        return False
+    try:
+        return bool(fn(M_MMAP_THRESHOLD, int(nbytes)))  # 1 on success
+    except Exception:
+        log.debug("mallopt failed", exc_info=True)
+        return False
 
 
 def trim() -> bool:

@@ -10,6 +10,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from recording import heap
 from recording.writer import Recorder
 from wire import bus, codec
 from wire.messages import TOPIC_DECODED, TOPIC_FORCES, TOPIC_STATUS, Header, Status, now_ns
@@ -122,6 +123,9 @@ class RecorderService:
         (so a loop stuck on a hung disk misses its watchdog), STOPPING=1 at the end.
         """
         notify = notify or (lambda state: None)
+        # This loop is the recorder process: its chunk-sized buffers get their own
+        # mappings from here on, returned when freed (recording.heap; glibc only).
+        heap.pin_mmap_threshold()
         notify("READY=1")
         if self.catchup is not None:
             self.catchup.start()  # subscribed already: the live stream waits in the queue

@@ -5,6 +5,8 @@ from __future__ import annotations
 import ctypes
 import os
 import platform
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -45,6 +47,36 @@ def test_trim_gives_freed_heap_pages_back() -> None:
     assert before - after > 10e6, (before, after)  # 19.7 MB were freed
 
 
+PINNED = """
+import ctypes, sys
+from pathlib import Path
+from recording import heap
+def rss():
+    return int(Path("/proc/self/statm").read_text().split()[1]) * 4096
+libc = ctypes.CDLL(None)
+libc.malloc.restype = ctypes.c_void_p
+libc.malloc.argtypes = [ctypes.c_size_t]
+libc.free.argtypes = [ctypes.c_void_p]
+assert heap.pin_mmap_threshold()
+big = 8 << 20  # a chunk buffer freed: glibc would raise its threshold to 8 MB
+p = libc.malloc(big); ctypes.memset(p, 1, big); libc.free(p)
+before = rss()
+p = libc.malloc(4 << 20); ctypes.memset(p, 1, 4 << 20)
+kept = libc.malloc(100)  # allocated after it: the heap's top cannot shrink past it
+libc.free(p)
+print(rss() - before)
+"""
+
+
+@pytest.mark.skipif(not GLIBC, reason="mallopt's options are glibc's")
+def test_pinned_threshold_returns_a_freed_chunk_buffer_at_once() -> None:
+    # In a fresh interpreter: the setting is process-wide. Unpinned, glibc serves the
+    # 4 MB block from the heap after the 8 MB one was freed, and it stays resident.
+    out = subprocess.run([sys.executable, "-c", PINNED], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1], timeout=60, check=True)
+    assert int(out.stdout) < 1e6, out.stdout
+
+
 def test_without_malloc_trim_it_is_a_no_op_and_recording_goes_on(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     class NoTrimLibc:  # a C library without malloc_trim (musl, macOS)
@@ -61,8 +93,10 @@ def test_without_malloc_trim_it_is_a_no_op_and_recording_goes_on(
     assert heap._find_malloc_trim() is None
 
     monkeypatch.setattr(heap, "_malloc_trim", None)
+    monkeypatch.setattr(heap, "_mallopt", None)
     assert not heap.available()
     assert heap.trim() is False
+    assert heap.pin_mmap_threshold() is False
     rec = Recorder(tmp_path, chunk_size=50_000)
     sent = [codec.encode(synth.force_block(i * 1000, 1000)) for i in range(5)]
     for i, p in enumerate(sent):
