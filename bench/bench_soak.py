@@ -14,14 +14,24 @@ A service that runs for months must not grow. Two modes:
   as possible and `bus.lossless = true` makes the acquisition's and the decoder's
   publishers wait for the slowest subscriber (back-pressure) instead of dropping; the
   run ends when `--hours` of data have been recorded (or at `--max-wall`).
-- `--mode sim`: the simulated DAQ paced in real time for `--seconds` (the old soak).
+- `--mode sim`: the daemon's default sources (the simulated sensor at `--rate`, 1 kHz
+  by default, and the simulated IMU at 200 Hz), the default fused decoder and the
+  recorder, paced in real time for `--seconds`, files rotated every `--rotate-minutes`
+  (10; the daemon's default is 60). Samples in and out as above, IMU samples too.
 
 Resident memory, CPU and open file descriptors of each process are sampled from /proc
-every `--every` seconds; the baseline is each process's own value after `--warmup`.
+every `--every` seconds (and /proc/PID/smaps_rollup, saved with `--json`); the figures
+start after `--warmup`. Growth is given three ways, because a sample falls at a random
+phase of the recorder's chunk work (buffers of up to `chunk_mb` alive or not): the
+least-squares line, the Theil-Sen slope of all samples, and the Theil-Sen slope of the
+floors (the minimum of each `--window` seconds: what stays resident between those
+buffers), each as slope x duration / median RSS. `--analyse FILE.json` prints the
+table again from a saved series.
 
-    .venv/bin/python bench/bench_soak.py --hours 24 --speed 0 --max-wall 3600
+    .venv/bin/python bench/bench_soak.py --hours 24 --speed 0 --max-wall 1380 --every 5
+    .venv/bin/python bench/bench_soak.py --speed 0 --backlog-s 0 --keep-gb 2 --json soak.json
     .venv/bin/python bench/bench_soak.py --hours 24 --speed 100
-    .venv/bin/python bench/bench_soak.py --mode sim --seconds 300 --rate 20000
+    .venv/bin/python bench/bench_soak.py --mode sim --seconds 5400 --warmup 120 --json rt.json
 """
 
 from __future__ import annotations
