@@ -4,8 +4,8 @@ Every chunk the recorder writes goes through buffers of up to `recorder.chunk_mb
 chunk being built, its compressed copy, the record around it): megabytes allocated and
 freed every second. glibc serves them from its heaps once its dynamic mmap threshold has
 risen to their size (it does, after the first such buffer is freed), and freed heap
-memory stays resident until the top of the heap is free: the process's RSS then wanders
-by a few chunk sizes with what happens to sit above them (BENCHMARKS.md, "Soak").
+memory stays resident while anything allocated later sits above it: the process's RSS
+then wanders by a few chunk sizes and creeps up (12 MB/h at 1 kHz; BENCHMARKS.md, "Soak").
 
 Two remedies, both used by the recorder process:
 
@@ -40,7 +40,7 @@ def _libc_function(name: str) -> Any:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or None)
         return getattr(libc, name)  # AttributeError where the C library has none
-    except (OSError, AttributeError):
+    except (OSError, AttributeError, TypeError):  # TypeError: CDLL(None) on Windows
         return None
 
 
