@@ -25,6 +25,7 @@ from ports import free_ports
 
 from config.daemon import DaemonConfig
 from recording import reader
+from recording.catchup import RECORDER_SOURCE
 from sixaxis.supervisor import Child, Supervisor
 
 
@@ -112,9 +113,14 @@ def test_acquire_killed_continues_index_and_marks_gap(
     before, after = int(idx[holes[0]]), int(idx[holes[0] + 1])
     missing = after - before - 1
     gaps = [g for d in data["gap"] for g in d.messages if g.stream == "raw/forces"]
-    assert len(gaps) == 1, gaps
-    assert gaps[0].header.first_sample == after and gaps[0].lost == missing
-    assert "restarted" in gaps[0].reason
+    # The restarted acquisition announces what it did not acquire. A block the killed
+    # process had handed to ZeroMQ but not yet sent is announced by the recorder instead
+    # (recording/catchup.py), when the kill lands on one: together, every missing sample
+    # is announced exactly once.
+    producer = [g for g in gaps if g.header.source != RECORDER_SOURCE]
+    assert len(producer) == 1, gaps
+    assert producer[0].header.first_sample == after and "restarted" in producer[0].reason
+    assert sum(g.lost for g in gaps) == missing, gaps
     # the wall-clock time lost: at least the supervisor's 1 s restart delay
     assert 1000 <= missing < 30000
     # the IMU stream continues as well, with its own gap record
@@ -151,7 +157,7 @@ def test_self_check_problem_makes_run_exit_nonzero(
     assert m, run.out
     gap = [g for d in _load_all(tmp / "rec", ["gap"]).get("gap", []) for g in d.messages
            if g.stream == "raw/forces"]
-    assert int(m.group(3)) == gap[0].lost  # the self-check sees exactly what was lost
+    assert int(m.group(3)) == sum(g.lost for g in gap)  # exactly what the gap records say
     assert "self-check: PROBLEMS" in run.out and "samples missing" in run.out
     assert "exit code 3" in "".join(run.err) and "raw/forces" in "".join(run.err)
 
