@@ -173,6 +173,7 @@ def test_publisher_counts_plain_and_marked_subscribers(
         finally:
             plain.close(linger=0)
         deadline = time.monotonic() + 20
-        while pub.peers and time.monotonic() < deadline:
+        # the two counts are updated by separate events (disconnect, unsubscribe): wait for both
+        while (pub.peers or pub.ready_subscribers) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert pub.peers == 0 and pub.ready_subscribers == 0
