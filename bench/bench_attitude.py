@@ -179,17 +179,68 @@ def windows(seconds: float) -> list[tuple[float, float]]:
     return [first, (seconds - 10.0, seconds)]
 
 
-def run_case(name: str, case: Case, seconds: float) -> tuple[list[str], list[str]]:
-    """(attitude rows, body-frame rows) of the markdown tables."""
+def parse_windows(text: str) -> list[tuple[float, float]]:
+    """"50-60,590-600" -> [(50, 60), (590, 600)]."""
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        lo, hi = float(a), float(b)
+        if not 0 <= lo < hi:
+            raise ValueError(f"--windows: bad window {part!r} (want lo-hi, 0 <= lo < hi)")
+        out.append((lo, hi))
+    return out
+
+
+START_S = (15.0, 60.0)  # the start window: the transient has peaked, the model is young
+
+
+def start_row(name: str, label: str, r: decoder.DecodeResult, tilt: F64, acc_true: F64,
+              seconds: float) -> str:
+    """The start transient and the worst late window of one fused run: peak tilt in the
+    first 60 s (and when), tilt RMS / sigma RMS over 0-15 s, 15-60 s and the whole run,
+    the largest |error| / sigma ratio's 99th percentile over 15-60 s, and the worst da z0
+    over the aligned 10 s windows of the second half (300-600 s of a 600 s run)."""
+    sig = np.degrees(r.attitude_sigma[:, 0])
+    head = slice(0, round(min(60.0, seconds) * RATE))
+    k = int(np.argmax(tilt[head]))
+    cells = [f"{tilt[k]:.3g} at {k / RATE:.0f} s"]
+    for a, b in ((0.0, START_S[0]), START_S, (0.0, seconds)):
+        sl = slice(round(a * RATE), round(min(b, seconds) * RATE))
+        cells.append(f"{rms(tilt[sl]):.3g} / {rms(sig[sl]):.3g}" if sl.stop > sl.start else "-")
+    sl = slice(round(START_S[0] * RATE), round(min(START_S[1], seconds) * RATE))
+    cells.append(f"{np.percentile(tilt[sl] / sig[sl], 99):.2g}" if sl.stop > sl.start else "-")
+    worst = []
+    for a in np.arange(seconds / 2, seconds - 9.999, 10.0):
+        ws = slice(round(a * RATE), round((a + 10.0) * RATE))
+        worst.append((decoder.error_percent(r.acc[ws, 2:3], acc_true[ws, 2:3]), a))
+    w, at = max(worst) if worst else (math.nan, 0.0)
+    cells.append(f"{w:.3g} at {at:g}-{at + 10:g} s")
+    return f"| {name} | {label} | " + " | ".join(cells) + " |"
+
+
+RUNS = ("integrate", "noimu", "imu", "imufusion")
+
+
+def run_case(name: str, case: Case, seconds: float,
+             wins: list[tuple[float, float]] | None = None,
+             runs_wanted: tuple[str, ...] = RUNS
+             ) -> tuple[list[str], list[str], list[str]]:
+    """(attitude rows, body-frame rows, start rows) of the markdown tables."""
     model = load_model("paper-sim")
     m = case.motion
     sf_true = quat_ops.rotate_inverse(m.quat, m.acc - model.g)
     eb_true = quat_ops.rotate_inverse(m.quat, m.eps)
     rows: list[str] = []
     body: list[str] = []
-    runs: list[tuple[str, str, str | None]] = [("integrate", "integrate", None),
-                                               ("fused, no IMU", "fused", None)]
-    runs += [(f"fused + {k} IMU (gyro, mag)", "fused", k) for k in case.imu]
+    start: list[str] = []
+    wins = wins if wins is not None else windows(seconds)
+    runs: list[tuple[str, str, str | None]] = []
+    if "integrate" in runs_wanted:
+        runs.append(("integrate", "integrate", None))
+    if "noimu" in runs_wanted:
+        runs.append(("fused, no IMU", "fused", None))
+    if "imu" in runs_wanted:
+        runs += [(f"fused + {k} IMU (gyro, mag)", "fused", k) for k in case.imu]
     for label, att, kind in runs:
         imu_in = None
         cfg = None
@@ -201,7 +252,9 @@ def run_case(name: str, case: Case, seconds: float) -> tuple[list[str], list[str
                            attitude_config=cfg)
         dt = time.perf_counter() - t0
         tilt, yaw = np.degrees(attitude_error(r.quat, m.quat, model.g))
-        for a, b in windows(seconds):
+        if att == "fused":
+            start.append(start_row(name, label, r, tilt, m.acc, seconds))
+        for a, b in wins:
             sl = slice(round(a * RATE), round(b * RATE))
             da = [decoder.error_percent(r.acc[sl, i:i + 1], m.acc[sl, i:i + 1]) for i in range(3)]
             tw, yw = tilt[sl], yaw[sl]
@@ -224,20 +277,20 @@ def run_case(name: str, case: Case, seconds: float) -> tuple[list[str], list[str
                 body.append(
                     f"| {name} | {a:g}-{b:g} s | {sf:.2g} | {ef:.3g} | {fl_f:.3g} | {rng_f:.3g} "
                     f"| {eb:.2g} | {ee:.3g} | {fl_e:.3g} | {rng_e:.3g} |")
-    for kind in case.imu:
+    for kind in (case.imu if "imufusion" in runs_wanted else {}):
         for use_mag in (False, True):
             ft = fusion_tilt(case, kind, use_mag)
             if ft is None:
                 rows.append(f"| {name} | imufusion | - | (not installed: pip install -e "
                             "'.[bench]') | | | | | | | |")
-                return rows, body
-            for a, b in windows(seconds):
+                return rows, body, start
+            for a, b in wins:
                 sl = slice(round(a * IMU_RATE), round(b * IMU_RATE))
                 tw = ft[sl]
                 what = "gyro, acc, mag" if use_mag else "gyro, acc"
                 rows.append(f"| {name} | imufusion AHRS, {kind} IMU ({what}) "
                             f"| {a:g}-{b:g} s | | | | {rms(tw):.3g} / {tw.max():.3g} | | | | |")
-    return rows, body
+    return rows, body, start
 
 
 def throughput(forces: F64, repeats: int) -> tuple[float, float]:
@@ -272,8 +325,23 @@ def main() -> int:
     ap.add_argument("--imu", default="table3,table3-dph,wt901",
                     help="simulated IMU error models (imu.sim.ImuErrorModel.preset)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--repeats", type=int, default=5, help="throughput repeats (median)")
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="throughput repeats (median; 0: no throughput run)")
+    ap.add_argument("--windows", default=None,
+                    help="windows of the table, s, e.g. 50-60,590-600 (default: 50-60 and "
+                         "the last 10 s)")
+    ap.add_argument("--runs", default=",".join(RUNS),
+                    help=f"which estimators to run, of {','.join(RUNS)} (imu: fused with "
+                         "each --imu model)")
     args = ap.parse_args()
+    runs_wanted = tuple(k for k in args.runs.split(",") if k)
+    for k in runs_wanted:
+        if k not in RUNS:
+            ap.error(f"--runs: unknown run {k!r} (known: {', '.join(RUNS)})")
+    try:
+        wins = parse_windows(args.windows) if args.windows else windows(args.seconds)
+    except ValueError as e:
+        ap.error(str(e))
     imu_models = [k for k in args.imu.split(",") if k]
     for k in imu_models:
         if k not in FILTER_CONFIG:
@@ -293,14 +361,28 @@ def main() -> int:
     print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     first_forces = None
     body_rows: list[str] = []
+    start_rows: list[str] = []
     for name in args.scenarios.split(","):
         case = make_case(name, args.seconds, args.noise, args.seed, imu_models)
         if first_forces is None:
             first_forces = case.forces[:60_000]
-        rows, body = run_case(name, case, args.seconds)
+        rows, body, start = run_case(name, case, args.seconds, wins, runs_wanted)
         for row in rows:
             print(row, flush=True)
         body_rows += body
+        start_rows += start
+    if start_rows:
+        print()
+        print("Start transient and late worst case (fused runs): peak tilt in the first 60 s; "
+              "tilt RMS / the filter's tilt sigma RMS, deg, over 0-15 s, 15-60 s and the "
+              "whole run; the 99th percentile of tilt error / sigma over 15-60 s; the worst "
+              "da z0 (%) over the aligned 10 s windows of the run's second half")
+        print()
+        print("| scenario | attitude | peak tilt (0-60 s) | 0-15 s | 15-60 s | whole run | "
+              "p99 error/sigma 15-60 s | worst da z0 |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|")
+        for row in start_rows:
+            print(row)
     print()
     print("Body-frame outputs (algebraic in the forces, the same for every attitude "
           "estimator): eq. 39 in %, RMS error per component, the noise floor (force noise "
@@ -312,7 +394,7 @@ def main() -> int:
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for row in body_rows:
         print(row)
-    if first_forces is not None:
+    if first_forces is not None and args.repeats > 0:
         si, sf = throughput(first_forces, args.repeats)
         print()
         print(f"Throughput, StreamDecoder in blocks of 1000 ({len(first_forces):,} samples, median "
