@@ -36,7 +36,7 @@ DEG = math.pi / 180.0
 
 ATTITUDES = ("integrate", "fused")
 DEFAULT_ATTITUDE = "fused"
-STATE_VERSION = 3  # 3: the second motion band (45 error states)
+STATE_VERSION = 4  # 3: the second motion band (45 error states); 4: the reported excess D
 
 
 @dataclass
@@ -78,6 +78,13 @@ class ImuInput:
 # axis, damping 0.3 (600 s, wave buoy, WT901: da z0 0.84 / 0.97 % in the 50-60 / 590-600
 # s windows against 0.86 / 1.05 with one band at 0.5; docs/decoder.md)
 STABLE_GYRO_MOTION: dict[str, Any] = {"motion_bands": 2, "motion_damping": 0.3}
+# Their start-up: the gravity condition's misfit while the motion model is young (warm_gain
+# x the chi-square variance 2 / n of moments from n independent samples, of the
+# innovation variance the gain assumed) in the reported tilt sigma only, through the
+# filter's own gains: the estimate is unchanged (wave buoy, WT901, tilt 15-60 s: 0.37 deg
+# RMS against a sigma of 0.12 before, 0.21 now; docs/decoder.md, "Start transient")
+STABLE_GYRO_START: dict[str, Any] = {"warm_time_s": 120.0, "warm_gain": 300.0,
+                                     "warm_sigma_only": True}
 
 
 @dataclass(frozen=True)
@@ -149,6 +156,11 @@ class AttitudeConfig:
     # is still at its initial guess
     warm_time_s: float = 0.0
     warm_gain: float = 1.0
+    # True: the misfit enters only the reported tilt sigma (the covariance of the same
+    # gains under it: P + D), not the gains, so the estimate is that of warm_time_s 0; its
+    # size is warm_gain x 2 / n of the innovation variance, n the samples of the motion
+    # seen (time / (pi std v / std a)), tracked for at least warm_time_s
+    warm_sigma_only: bool = False
     # start (the convention: at rest, identity orientation)
     initial_tilt_rad: float = 1e-5
     initial_yaw_rad: float = 1e-6
@@ -175,7 +187,7 @@ class AttitudeConfig:
         base: dict[str, Any] = dict(gyro_range_dps=2000.0, gyro_noise_dps=0.1, gyro_bias_dps=5.0,
                     gyro_bias_walk_dps=3e-4, imu_bandwidth_hz=20.0, imu_filter_order=2,
                     gyro_rel_error=0.002, motion_time_from_displacement=True,
-                    mag_noise_rad=0.014, **STABLE_GYRO_MOTION)
+                    mag_noise_rad=0.014, **STABLE_GYRO_MOTION, **STABLE_GYRO_START)
         base.update(changes)
         return cls(**base)
 
@@ -186,7 +198,8 @@ class AttitudeConfig:
         is told the short-term growth of that bias, sqrt(2 / 100 s) of its std, 3.8e-4
         deg/s per sqrt(s), and, the gyro being stable, the stable-gyro settings of `wt901`."""
         base: dict[str, Any] = dict(gyro_bias_walk_dps=3.817e-4, gyro_rel_error=0.002,
-                                    motion_time_from_displacement=True, **STABLE_GYRO_MOTION)
+                                    motion_time_from_displacement=True, **STABLE_GYRO_MOTION,
+                                    **STABLE_GYRO_START)
         base.update(changes)
         return cls(**base)
 
@@ -256,6 +269,7 @@ class AttitudeConfig:
         c[fk.C_BANDS] = self.motion_bands
         c[fk.C_WARM] = self.warm_time_s
         c[fk.C_WARM_GAIN] = self.warm_gain
+        c[fk.C_WARM_SIGMA] = 1.0 if self.warm_sigma_only else 0.0
         return c
 
 

@@ -39,6 +39,7 @@ VZ2, VY2, VU2 = 36, 39, 42
 N_ERR = 45
 
 YAW_SIGMA_MAX = math.pi / math.sqrt(3.0)  # rad: the std of a yaw uniform on the circle
+YOUNG = 2.0  # relative variance of a variance estimated from one sample (chi-square: 2 / n)
 
 # Nominal / bookkeeping state `s` (float64 vector).
 S_V = 0  # (3) integrated ground velocity v_est
@@ -87,7 +88,9 @@ S_OSC2_KEY = 200  # (7) as S_OSC_KEY, slow band
 S_OSC2_F = 207  # (48)
 S_OSC2_Q = 255  # (48)
 S_T = 303  # s of stream time filtered (the start-up inflation of the gravity condition)
-N_STATE = 304
+S_DON = 304  # 1 while the reported covariance's excess D (below) is tracked
+S_D = 305  # (N_ERR^2) D = P_reported - P: the start-up misfit, through the filter's own gains
+N_STATE = S_D + N_ERR * N_ERR
 
 # Accumulators since the last update `acc`.
 A_INT = 0  # (9) integral of R dt
@@ -142,7 +145,8 @@ C_MAG_LEARN_MAX = 30  # most samples averaged for the magnetic reference
 C_BANDS = 31  # 1 or 2 motion bands per ground axis
 C_WARM = 32  # s: start-up time over which the gravity condition's noise is inflated
 C_WARM_GAIN = 33  # inflation at the start, in units of the model's own variance
-N_CFG = 34
+C_WARM_SIGMA = 34  # 1: that inflation enters only the reported sigma (D), not the gains
+N_CFG = 35
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -267,6 +271,57 @@ def _scalar_update(p, dx, h_idx, h_val, nh, innov, r, k_mask, no_yaw, gu, bv, ac
 
 
 @_jit
+def _gain(p, h_idx, h_val, nh, r, mode, gu, bv, act, na, k):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """k (N_ERR,): the gain the filter's scalar update takes from P (as _scalar_update and
+    _yaw_update; mode 0: optimal, 1: vertical parts removed (no_yaw), 2: attitude, rate and
+    biases only, projected on the vertical (the magnetometer)); zeros if not applied."""
+    ph = np.zeros(p.shape[0])
+    for a_ in range(na):
+        i = act[a_]
+        acc = 0.0
+        for t in range(nh):
+            acc += p[i, h_idx[t]] * h_val[t]
+        ph[i] = acc
+    sv = r
+    for t in range(nh):
+        sv += h_val[t] * ph[h_idx[t]]
+    k[:] = 0.0
+    if not (sv > 0.0):
+        return
+    for a_ in range(na):
+        i = act[a_]
+        if mode < 2 or i < BG + 3:  # TH, OM, BA, BG come first
+            k[i] = ph[i] / sv
+    if mode > 0:
+        for blk, axis in ((TH, gu), (OM, bv), (BA, bv), (BG, bv)):
+            d = k[blk] * axis[0] + k[blk + 1] * axis[1] + k[blk + 2] * axis[2]
+            for i in range(3):
+                k[blk + i] = k[blk + i] - d * axis[i] if mode == 1 else d * axis[i]
+
+
+@_jit
+def _excess_update(d, k, h_idx, h_val, nh, dr, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """D = P_reported - P through a scalar update with the filter's gain k, whose true
+    noise exceeds the one the gain assumed by dr: (I - k h^T) D (I - k h^T)^T + dr k k^T
+    (both covariances take the same Joseph update; P's own noise cancels)."""
+    dh = np.zeros(d.shape[0])
+    for a_ in range(na):
+        i = act[a_]
+        acc = 0.0
+        for t in range(nh):
+            acc += d[i, h_idx[t]] * h_val[t]
+        dh[i] = acc
+    c = dr
+    for t in range(nh):
+        c += h_val[t] * dh[h_idx[t]]
+    for a_ in range(na):
+        i = act[a_]
+        for b_ in range(na):
+            j = act[b_]
+            d[i, j] += -k[i] * dh[j] - dh[i] * k[j] + c * k[i] * k[j]
+
+
+@_jit
 def _companion(w0, zeta, order4, c):  # type: ignore[no-untyped-def]  # pragma: no cover
     """Coefficients c = [a0, a1, a2, a3] of the motion's characteristic polynomial:
     order 3: (s + w0)(s^2 + 2 zeta w0 s + w0^2) (a3 unused); order 4: two pairs at w0,
@@ -356,10 +411,12 @@ def _put_block(m, idx4, blk, add):  # type: ignore[no-untyped-def]  # pragma: no
 
 
 @_jit
-def _gated_update(p, dx, idx, val, nh, innov, r, mean_i, gate2, ones, no_yaw, gu, bv, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
+def _gated_update(p, dx, idx, val, nh, innov, r, mean_i, gate2, ones, no_yaw, gu, bv, act, na,  # type: ignore[no-untyped-def]
+                  d, dr, kbuf):  # pragma: no cover
     """A velocity or position condition (h = ones on idx[:nh]): an innovation beyond the
     gate is a manoeuvre, which the mean state mean_i takes (its variance grows by the
-    innovation squared), not the tilt; then the scalar update."""
+    innovation squared), not the tilt; then the scalar update (and, with d of size > 1,
+    the reported covariance's excess with the misfit dr)."""
     nu = innov
     sv = 0.0
     for a_ in range(nh):
@@ -368,6 +425,11 @@ def _gated_update(p, dx, idx, val, nh, innov, r, mean_i, gate2, ones, no_yaw, gu
             sv += p[idx[a_], idx[b_]]
     if nu * nu > gate2 * (sv + r):
         p[mean_i, mean_i] += nu * nu
+    if d.shape[0] > 1:
+        _gain(p, idx, val, nh, r, 1 if no_yaw else 0, gu, bv, act, na, kbuf)
+        if dr < 0.0:  # -dr: a fraction of the innovation variance the gain assumed
+            dr = -dr * (sv + r)
+        _excess_update(d, kbuf, idx, val, nh, dr, act, na)
     _scalar_update(p, dx, idx, val, nh, innov, r, ones, no_yaw, gu, bv, act, na)
 
 
@@ -593,6 +655,29 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
                 s[S_W + i], s[S_Z + i], s[S_Y + i], s[S_U + i] = nw_, nz_, ny_, nu_
             else:
                 s[S_Z2 + i], s[S_Y2 + i], s[S_U2 + i] = nz_, ny_, nu_
+    # The reported covariance's excess D over P (start-up, C_WARM_SIGMA): the same
+    # transition, no process noise of its own (P has it)
+    d_on = cfg[C_WARM_SIGMA] > 0.0 and (s[S_T] < cfg[C_WARM] or s[S_DON] > 0.0)
+    dmat = s[S_D:S_D + n * n].reshape((n, n)) if d_on else np.zeros((1, 1))
+    kbuf = np.zeros(n)
+    if d_on:
+        fd = np.zeros((n, n))
+        for a_ in range(na):
+            i = act[a_]
+            for t in range(nz_n[i]):
+                k, fik = nz_col[i, t], nz_val[i, t]
+                for b_ in range(na):
+                    j = act[b_]
+                    fd[i, j] += fik * dmat[k, j]
+        for a_ in range(na):
+            i = act[a_]
+            for b_ in range(a_, na):
+                j = act[b_]
+                acc_ = 0.0
+                for t in range(nz_n[j]):
+                    acc_ += fd[i, nz_col[j, t]] * nz_val[j, t]
+                dmat[i, j] = acc_
+                dmat[j, i] = acc_
     # -- measurements (sequential scalar updates on the error state dx)
     r_last = np.empty(9)
     _rot(chain, r_last)
@@ -612,19 +697,37 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     warm = 0.0
     if cfg[C_WARM] > 0.0 and s[S_T] < cfg[C_WARM]:
         warm = cfg[C_WARM_GAIN] * (1.0 - s[S_T] / cfg[C_WARM])
+    # C_WARM_SIGMA: the gains keep the model's noise, the misfit goes to D only. Its size
+    # there: the learnt variances are uncertain while the moments are young, relative
+    # variance YOUNG / n for n independent samples (n: the stream time over the band's
+    # correlation time pi tau), times the gain; so a fast motion is learnt (and the
+    # misfit gone) in seconds, a wave buoy's in a minute.
+    sig_only = cfg[C_WARM_SIGMA] > 0.0
+    warm_r = 0.0 if sig_only else warm
+    young = np.zeros(3)  # per axis
+    for i in range(3 if sig_only else 0):
+        tau_a = math.sqrt(max(s[S_SV2 + i], cfg[C_SU_MIN] ** 2) / max(s[S_SA2 + i], 1e-12))
+        n_eff = max(s[S_T] / (math.pi * tau_a), 1.0)
+        young[i] = cfg[C_WARM_GAIN] * YOUNG / n_eff
     no_yaw = cfg[C_NO_YAW] > 0.0
     for i in range(3):  # velocity: v_est = c + u (+ u2) + dv
         idx[0], idx[1], idx[2], idx[3] = DV + i, VC + i, VU + i, VU2 + i
         innov = s[S_V + i] - s[S_C + i] - s[S_U + i] - (s[S_U2 + i] if two else 0.0)
-        r_v = cfg[C_VEL_VAR] + warm * (s[S_SU2 + i] + (s[S_SU22 + i] if two else 0.0))
-        _gated_update(p, dx, idx, val, nh, innov, r_v, VC + i, cfg[C_GATE2], ones, no_yaw,
-                      gu, bv, act, na)
+        mis = s[S_SU2 + i] + (s[S_SU22 + i] if two else 0.0)
+        dr = warm * mis
+        if sig_only:
+            dr = -young[i]
+        _gated_update(p, dx, idx, val, nh, innov, cfg[C_VEL_VAR] + warm_r * mis, VC + i,
+                      cfg[C_GATE2], ones, no_yaw, gu, bv, act, na, dmat, dr, kbuf)
     for i in range(3):  # position: p_est = mean path + displacement (+ y2) + dp
         idx[0], idx[1], idx[2], idx[3] = DP + i, PC + i, VY + i, VY2 + i
         innov = s[S_P + i] - s[S_PC + i] - s[S_Y + i] - (s[S_Y2 + i] if two else 0.0)
-        r_p = cfg[C_POS_VAR] + warm * (s[S_SY2 + i] if s[S_SY2 + i] > 0.0 else 0.0)
-        _gated_update(p, dx, idx, val, nh, innov, r_p, PC + i, cfg[C_GATE2], ones, no_yaw,
-                      gu, bv, act, na)
+        mis = s[S_SY2 + i] if s[S_SY2 + i] > 0.0 else 0.0
+        dr = warm * mis
+        if sig_only:  # the displacement is the slow band's (the last)
+            dr = -young[i]
+        _gated_update(p, dx, idx, val, nh, innov, cfg[C_POS_VAR] + warm_r * mis, PC + i,
+                      cfg[C_GATE2], ones, no_yaw, gu, bv, act, na, dmat, dr, kbuf)
     if acc[A_GN] > 0:  # gyro: mean(gyro - LP(omega_est)) = d_omega + b_g
         ng = acc[A_GN]
         ybar = acc[A_GY] / ng
@@ -632,6 +735,9 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         for i in range(3):
             idx[0], idx[1] = OM + i, BG + i
             val[0], val[1] = 1.0, 1.0
+            if d_on:
+                _gain(p, idx, val, 2, r, 0, gu, bv, act, na, kbuf)
+                _excess_update(dmat, kbuf, idx, val, 2, 0.0, act, na)
             _scalar_update(p, dx, idx, val, 2, acc[A_GZ + i] / ng - s[S_BG + i], r, ones,
                            False, gu, bv, act, na)
     if acc[A_MN] > 0:  # magnetometer: yaw innovation = -gu . dtheta; yaw-only gain
@@ -657,6 +763,9 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         idx[0], idx[1], idx[2] = TH, TH + 1, TH + 2
         for i in range(3):
             val[i] = -gu[i] + d_r / hr2 * (s[S_MREF + i] - d_r * gu[i])
+        if d_on:
+            _gain(p, idx, val, 3, cfg[C_MAG_VAR] / (hr2 * nm), 2, gu, bv, act, na, kbuf)
+            _excess_update(dmat, kbuf, idx, val, 3, 0.0, act, na)
         _yaw_update(p, dx, idx, val, acc[A_MZ] / nm, cfg[C_MAG_VAR] / (hr2 * nm), mask,
                     gu, bv, act, na)
     # -- injection
@@ -713,7 +822,25 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     else:
         s[S_YT] += T
     q_rate = q_a if s[S_GYRO] <= 0.0 else min(q_a, cfg[C_BG_WALK])
-    _sigmas(p, gu, s, q_rate)
+    if d_on:  # the reported sigma from P + D; D is dropped once it is negligible
+        pr = p.copy()
+        tr_p = 0.0
+        tr_d = 0.0
+        for i in range(3):
+            tr_p += p[TH + i, TH + i]
+            tr_d += dmat[TH + i, TH + i]
+            for j in range(3):
+                pr[TH + i, TH + j] += dmat[TH + i, TH + j]
+        _sigmas(p, gu, s, q_rate)
+        yaw_sig = s[S_SIG + 1]  # the yaw sigma stays P's (its own floors, the magnetometer)
+        _sigmas(pr, gu, s, q_rate)
+        s[S_SIG + 1] = yaw_sig
+        s[S_DON] = 1.0
+        if s[S_T] >= cfg[C_WARM] and not (abs(tr_d) > 1e-2 * tr_p):
+            dmat[:, :] = 0.0
+            s[S_DON] = 0.0
+    else:
+        _sigmas(p, gu, s, q_rate)
     for i in range(N_ACC):
         acc[i] = 0.0
 

@@ -1,0 +1,100 @@
+"""The fused filter's start-up: an honest sigma while the motion model is young."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import decoder
+from decoder import AttitudeConfig, ImuInput, StreamDecoder, forward_forces
+from decoder import quaternion as quat_ops
+from decoder.simulate import SCENARIOS, Motion, simulate
+from imu.sim import ImuErrorModel, ImuSimulator
+
+MODEL = decoder.SensorModel(mass=0.5, half_edge=0.021, branch_length=0.024, stiffness=2.07e8)
+RATE = 1000.0
+NOISE_N = 4e-4  # 0.2 mV RMS through the default 0.5 V/N chain (daq.charge_amp)
+GU = np.array([1.0, 0.0, 0.0])
+
+
+def _buoy(seconds: float, seed: int) -> tuple[Motion, np.ndarray, ImuInput]:
+    """The wave buoy with 0.2 mV of force noise and a WT901 whose turn-on gyro bias is
+    drawn within +-5 deg/s (seed 1: 0.1, 4.5, -3.6 deg/s)."""
+    m = simulate(SCENARIOS["wave-buoy"], RATE, seconds)
+    f = forward_forces(MODEL, m.acc, m.eps, m.quat)
+    f = f + np.random.default_rng(seed).normal(0.0, NOISE_N, f.shape)
+    sub = Motion(*(getattr(m, k)[::5] for k in ("t", "acc", "eps", "quat", "body_rate")))
+    out = ImuSimulator(200.0, ImuErrorModel.wt901(), seed=seed).apply(sub)
+    return m, f, ImuInput(out.t, out.gyro, out.acc, out.mag)
+
+
+def _tilt(q: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    e = quat_ops.to_rotvec(quat_ops.multiply(q_true, quat_ops.conjugate(q)))
+    return np.asarray(np.linalg.norm(e - np.outer(e @ GU, GU), axis=1))
+
+
+def _rms(x: np.ndarray) -> float:
+    return math.sqrt(float(np.mean(np.square(x))))
+
+
+BUOY = _buoy(60.0, seed=1)
+
+
+def test_start_up_sigma_is_honest_while_the_turn_on_bias_is_learnt() -> None:
+    # The WT901's turn-on bias is pinned by the gravity condition once its motion model has
+    # seen some motion; until then that condition's misfit is not white noise, and the
+    # filter's own covariance said 0.12 deg over 15-60 s against 0.37 deg of tilt error
+    # (3x). The preset carries that misfit in the reported covariance only: the tilt
+    # error must be within 2 sigma there and over the whole start (measured 1.8 / 1.0).
+    m, f, imu = BUOY
+    r = decoder.decode(MODEL, f, RATE, imu=imu, attitude_config=AttitudeConfig.wt901())
+    tilt, sig = _tilt(r.quat, m.quat), r.attitude_sigma[:, 0]
+    for lo, hi in ((15, 60), (0, 60)):
+        sl = slice(lo * 1000, hi * 1000)
+        ratio = _rms(tilt[sl]) / _rms(sig[sl])
+        assert 0.5 < ratio < 2.0, (lo, hi, ratio, math.degrees(_rms(tilt[sl])))
+    # without the misfit (the filter's own P) the same estimate was 3x optimistic
+    own = decoder.decode(MODEL, f, RATE, imu=imu,
+                         attitude_config=AttitudeConfig.wt901(warm_time_s=0.0))
+    sl = slice(15_000, 60_000)
+    assert _rms(tilt[sl]) / _rms(own.attitude_sigma[sl, 0]) > 2.5
+    # ... and it is the same estimate: the gains (hence the bias learning) are unchanged
+    assert np.array_equal(r.quat, own.quat) and np.array_equal(r.acc, own.acc)
+    # the reported excess fades once the model is learnt: the late sigma is P's again
+    late = slice(55_000, 60_000)
+    assert _rms(r.attitude_sigma[late, 0]) < 1.25 * _rms(own.attitude_sigma[late, 0])
+
+
+def test_start_up_sigma_only_mode_is_validated_and_snapshotted() -> None:
+    # the excess is part of the snapshot (state version 4): a stream resumed during the
+    # start-up continues its sigma; older versions are refused by name
+    m, f, imu = BUOY
+    cfg = AttitudeConfig.wt901()
+    assert cfg.warm_sigma_only and cfg.warm_time_s > 0
+    assert AttitudeConfig().warm_time_s == 0.0  # the default filter is unchanged
+    k = 20_000
+    t = np.asarray(imu.t_s)
+    g, a, mg = (np.asarray(x) for x in (imu.gyro, imu.acc, imu.mag))
+    whole = decoder.decode(MODEL, f[:30_000], RATE, imu=ImuInput(t[:6000], g[:6000], a[:6000],
+                                                                   mg[:6000]),
+                           attitude_config=cfg)
+    first = StreamDecoder(MODEL, RATE, attitude_config=cfg)
+    sel = t * RATE < k
+    out1 = first.push(f[:k], imu=ImuInput(t[sel], g[sel], a[sel], mg[sel]))
+    state = json.loads(json.dumps(first.attitude_state()))
+    assert state["version"] == 4
+    last = len(out1) - 1
+    second = StreamDecoder(MODEL, RATE, attitude_config=cfg)
+    second.set_state(out1.quat[-1], out1.body_rate[-1], attitude_state=state)
+    sel = (t * RATE >= k) & (t * RATE < 30_000)
+    out2 = second.push(f[last:30_000], imu=ImuInput(t[sel] - last / RATE, g[sel], a[sel],
+                                                     mg[sel]))
+    n = len(out2)
+    ref = whole.attitude_sigma[last:last + n, 0]
+    assert np.abs(out2.attitude_sigma[:n, 0] - ref).max() < 0.05 * ref.max()
+    with pytest.raises(ValueError, match="attitude state version 3 not supported"):
+        StreamDecoder(MODEL, RATE, attitude_config=cfg).set_state(
+            out1.quat[-1], out1.body_rate[-1], attitude_state=dict(state, version=3))
