@@ -198,8 +198,9 @@ def start_row(name: str, label: str, r: decoder.DecodeResult, tilt: F64, acc_tru
               seconds: float) -> str:
     """The start transient and the worst late window of one fused run: peak tilt in the
     first 60 s (and when), tilt RMS / sigma RMS over 0-15 s, 15-60 s and the whole run,
-    the largest |error| / sigma ratio's 99th percentile over 15-60 s, and the worst da z0
-    over the aligned 10 s windows of the second half (300-600 s of a 600 s run)."""
+    the largest |error| / sigma ratio's 99th percentile over 15-60 s, the worst da z0
+    over the aligned 10 s windows of the second half (300-600 s of a 600 s run) and da z0
+    (eq. 39) over that whole half."""
     sig = np.degrees(r.attitude_sigma[:, 0])
     head = slice(0, round(min(60.0, seconds) * RATE))
     k = int(np.argmax(tilt[head]))
@@ -215,6 +216,8 @@ def start_row(name: str, label: str, r: decoder.DecodeResult, tilt: F64, acc_tru
         worst.append((decoder.error_percent(r.acc[ws, 2:3], acc_true[ws, 2:3]), a))
     w, at = max(worst) if worst else (math.nan, 0.0)
     cells.append(f"{w:.3g} at {at:g}-{at + 10:g} s")
+    half = slice(round(seconds / 2 * RATE), round(seconds * RATE))
+    cells.append(f"{decoder.error_percent(r.acc[half, 2:3], acc_true[half, 2:3]):.3g}")
     return f"| {name} | {label} | " + " | ".join(cells) + " |"
 
 
@@ -376,11 +379,12 @@ def main() -> int:
         print("Start transient and late worst case (fused runs): peak tilt in the first 60 s; "
               "tilt RMS / the filter's tilt sigma RMS, deg, over 0-15 s, 15-60 s and the "
               "whole run; the 99th percentile of tilt error / sigma over 15-60 s; the worst "
-              "da z0 (%) over the aligned 10 s windows of the run's second half")
+              "da z0 (%) over the aligned 10 s windows of the run's second half, and da z0 "
+              "(eq. 39) over that whole half")
         print()
         print("| scenario | attitude | peak tilt (0-60 s) | 0-15 s | 15-60 s | whole run | "
-              "p99 error/sigma 15-60 s | worst da z0 |")
-        print("|---|---|---:|---:|---:|---:|---:|---:|")
+              "p99 error/sigma 15-60 s | worst 10 s da z0 | da z0, 2nd half |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
         for row in start_rows:
             print(row)
     print()

@@ -82,9 +82,12 @@ STABLE_GYRO_MOTION: dict[str, Any] = {"motion_bands": 2, "motion_damping": 0.3}
 # x the chi-square variance 2 / n of moments from n independent samples, of the
 # innovation variance the gain assumed) in the reported tilt sigma only, through the
 # filter's own gains: the estimate is unchanged (wave buoy, WT901, tilt 15-60 s: 0.37 deg
-# RMS against a sigma of 0.12 before, 0.21 now; docs/decoder.md, "Start transient")
+# RMS against a sigma of 0.12 before, 0.21 now); and the gyro used from the first sample of
+# a fresh stream (at rest: its low-pass model is exact), which learns the turn-on bias
+# against a decoded rate 0.1 s younger (peak tilt 1.33 -> 0.89 deg; docs/decoder.md,
+# "Start transient")
 STABLE_GYRO_START: dict[str, Any] = {"warm_time_s": 120.0, "warm_gain": 300.0,
-                                     "warm_sigma_only": True}
+                                     "warm_sigma_only": True, "gyro_settle_start_samples": 0}
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,9 @@ class AttitudeConfig:
     gyro_bias_dps: float = 1.0  # initial bias uncertainty (Table 3: zero error < 0.5)
     gyro_bias_walk_dps: float = 0.1  # bias random walk, deg/s per sqrt(s) (6 deg/s in 1 h)
     gyro_settle_samples: int = 20  # IMU samples after a start or gap before the gyro is used
+    # the same at a fresh stream's start (its first update interval: at rest by convention,
+    # so the low-pass model starts exact); None: gyro_settle_samples
+    gyro_settle_start_samples: int | None = None
     # noise of the field direction per sample and axis (noise / |field|, rad); the yaw
     # noise is this / the horizontal fraction of the field (0.5 at 60 deg inclination).
     # imu.sim's assumed magnetometer: 0.3 uT on 50 uT = 0.006 (table3), 0.6 uT = 0.012
@@ -231,6 +237,11 @@ class AttitudeConfig:
             raise ValueError(f"motion_bands must be 1 or 2, got {self.motion_bands!r}")
         if not self.slow_band_ratio > 0:
             raise ValueError(f"slow_band_ratio must be > 0, got {self.slow_band_ratio!r}")
+        if self.gyro_settle_start_samples is not None and not (
+                isinstance(self.gyro_settle_start_samples, int)
+                and self.gyro_settle_start_samples >= 0):
+            raise ValueError("gyro_settle_start_samples must be None or an integer >= 0, got "
+                             f"{self.gyro_settle_start_samples!r}")
         if self.imu_filter_order < 0:
             raise ValueError(f"imu_filter_order must be >= 0, got {self.imu_filter_order}")
 
@@ -254,6 +265,8 @@ class AttitudeConfig:
         c[fk.C_VC_WALK] = self.mean_velocity_walk**2
         c[fk.C_VEL_VAR] = self.velocity_noise_m_s**2
         c[fk.C_SETTLE] = self.gyro_settle_samples
+        c[fk.C_SETTLE0] = (self.gyro_settle_samples if self.gyro_settle_start_samples is None
+                           else self.gyro_settle_start_samples)
         c[fk.C_GAP] = 2.5 / self.imu_rate_hz
         c[fk.C_ALPHA_W2] = alpha_w2
         c[fk.C_FORCE_W2] = force_w2

@@ -146,7 +146,8 @@ C_BANDS = 31  # 1 or 2 motion bands per ground axis
 C_WARM = 32  # s: start-up time over which the gravity condition's noise is inflated
 C_WARM_GAIN = 33  # inflation at the start, in units of the model's own variance
 C_WARM_SIGMA = 34  # 1: that inflation enters only the reported sigma (D), not the gains
-N_CFG = 35
+C_SETTLE0 = 35  # as C_SETTLE, at a fresh stream's start (before its first update: at rest)
+N_CFG = 36
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -959,7 +960,9 @@ def _sample(j, q, w, xcol, x, s, acc, g, gu, h, rate, m6, cfg, imu_t, imu_gyro, 
                         zi[sec, e, 0] = zi_unit[sec, e] * wx
                         zi[sec, e, 1] = zi_unit[sec, e] * wy
                         zi[sec, e, 2] = zi_unit[sec, e] * wz
-                s[S_SETTLE] = cfg[C_SETTLE]
+                # at a fresh stream's start the sensor is at rest (the convention): the
+                # model's steady state is the IMU's own, so it may be used at once there
+                s[S_SETTLE] = cfg[C_SETTLE] if s[S_T] > 0.0 else cfg[C_SETTLE0]
             for comp in range(3):
                 xin = wx if comp == 0 else (wy if comp == 1 else wz)
                 for sec in range(sos.shape[0]):

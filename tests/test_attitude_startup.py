@@ -68,10 +68,31 @@ def test_start_up_sigma_is_honest_while_the_turn_on_bias_is_learnt() -> None:
     assert _rms(r.attitude_sigma[late, 0]) < 1.25 * _rms(own.attitude_sigma[late, 0])
 
 
+def test_gyro_used_from_a_fresh_streams_first_sample_shrinks_the_transient() -> None:
+    # At a fresh stream's start the sensor is at rest (the convention), so the IMU's
+    # low-pass model starts exact and the gyro is used at once, not after 20 samples: the
+    # turn-on bias is read against a decoded rate 0.1 s younger (it random-walks 0.2
+    # deg/s per sqrt(s)), which is what the tilt integrates until the gravity condition
+    # pins it (measured peak 0.89 against 1.33 deg, 0-15 s RMS 0.50 against 0.83)
+    m, f, imu = BUOY
+    peak, early = [], []
+    for settle in (0, 20):
+        cfg = AttitudeConfig.wt901(gyro_settle_start_samples=settle)
+        tilt = _tilt(decoder.decode(MODEL, f, RATE, imu=imu, attitude_config=cfg).quat, m.quat)
+        peak.append(float(tilt.max()))
+        early.append(_rms(tilt[:15_000]))
+    assert AttitudeConfig.wt901().gyro_settle_start_samples == 0
+    assert peak[0] < 0.8 * peak[1], np.degrees(peak)
+    assert early[0] < 0.8 * early[1], np.degrees(early)
+    assert AttitudeConfig().gyro_settle_start_samples is None  # the default: unchanged
+    with pytest.raises(ValueError, match="gyro_settle_start_samples"):
+        AttitudeConfig(gyro_settle_start_samples=-1)
+
+
 def test_start_up_sigma_only_mode_is_validated_and_snapshotted() -> None:
     # the excess is part of the snapshot (state version 4): a stream resumed during the
     # start-up continues its sigma; older versions are refused by name
-    m, f, imu = BUOY
+    _, f, imu = BUOY
     cfg = AttitudeConfig.wt901()
     assert cfg.warm_sigma_only and cfg.warm_time_s > 0
     assert AttitudeConfig().warm_time_s == 0.0  # the default filter is unchanged
