@@ -76,8 +76,10 @@ class ImuInput:
 
 # The motion model of the stable-gyro presets (wt901, table3-dph): two bands per ground
 # axis, damping 0.3 (600 s, wave buoy, WT901: da z0 0.84 / 0.97 % in the 50-60 / 590-600
-# s windows against 0.86 / 1.05 with one band at 0.5; docs/decoder.md)
-STABLE_GYRO_MOTION: dict[str, Any] = {"motion_bands": 2, "motion_damping": 0.3}
+# s windows against 0.86 / 1.05 with one band at 0.5; docs/decoder.md), the learnt
+# variances at their upper bound x 2 (0.79 / 0.97 -> 0.73 / 0.83 %)
+STABLE_GYRO_MOTION: dict[str, Any] = {"motion_bands": 2, "motion_damping": 0.3,
+                                      "variance_margin": 2.0}
 # Their start-up: the gravity condition's misfit while the motion model is young (warm_gain
 # x the chi-square variance 2 / n of moments from n independent samples, of the
 # innovation variance the gain assumed) in the reported tilt sigma only, through the
@@ -142,6 +144,9 @@ class AttitudeConfig:
     motion_bands: int = 1
     slow_band_ratio: float = 1.0  # initial 1 / w0 of the slow band / velocity_time_s
     adapt_time_s: float = 30.0  # both learned online with this time constant (0: fixed)
+    # the learnt variances used at their upper bound, x (1 + margin sqrt(2 / n)), n the
+    # independent samples in the adaptation's memory (adapt_time_s / (pi tau)); 0: off
+    variance_margin: float = 0.0
     velocity_time_bounds: tuple[float, float] = (0.02, 30.0)
     velocity_std_floor_m_s: float = 0.02
     mean_velocity_walk: float = 0.01  # m/s per sqrt(s)
@@ -283,6 +288,7 @@ class AttitudeConfig:
         c[fk.C_WARM] = self.warm_time_s
         c[fk.C_WARM_GAIN] = self.warm_gain
         c[fk.C_WARM_SIGMA] = 1.0 if self.warm_sigma_only else 0.0
+        c[fk.C_VAR_MARGIN] = self.variance_margin
         return c
 
 

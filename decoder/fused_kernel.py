@@ -147,7 +147,8 @@ C_WARM = 32  # s: start-up time over which the gravity condition's noise is infl
 C_WARM_GAIN = 33  # inflation at the start, in units of the model's own variance
 C_WARM_SIGMA = 34  # 1: that inflation enters only the reported sigma (D), not the gains
 C_SETTLE0 = 35  # as C_SETTLE, at a fresh stream's start (before its first update: at rest)
-N_CFG = 36
+C_VAR_MARGIN = 36  # >0: the learnt motion variances at their upper bound (see _update)
+N_CFG = 37
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -512,6 +513,19 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
                 else:  # velocity / acceleration
                     tau = math.sqrt(su2 / sa2)
             s[S_TAU + i] = min(max(tau, cfg[C_TAU_MIN]), cfg[C_TAU_MAX])
+            if cfg[C_VAR_MARGIN] > 0.0:
+                # A variance learnt over the adaptation's memory holds n ~ memory / (pi
+                # tau) independent samples (tau: the band's correlation time, at most
+                # std v / std a), so its relative std is sqrt(2 / n) (chi-square): the
+                # model takes it at that upper bound times the margin. On a slow motion
+                # (a wave buoy: n ~ 5-15) the model then admits the slow waves it has
+                # not seen enough of, rather than read them as tilt (docs/decoder.md).
+                tau_a = math.sqrt(su2 / sa2)
+                for b in range(2 if two else 1):
+                    k_tau = S_TAU if b == 0 else S_TAU2
+                    k_su2 = S_SU2 if b == 0 else S_SU22
+                    n_eff = max(cfg[C_ADAPT_TIME] / (math.pi * min(s[k_tau + i], tau_a)), 0.5)
+                    s[k_su2 + i] *= 1.0 + cfg[C_VAR_MARGIN] * math.sqrt(2.0 / n_eff)
     # -- transition
     n = N_ERR
     f = np.eye(n)

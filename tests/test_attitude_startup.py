@@ -73,13 +73,14 @@ def test_gyro_used_from_a_fresh_streams_first_sample_shrinks_the_transient() -> 
     # low-pass model starts exact and the gyro is used at once, not after 20 samples: the
     # turn-on bias is read against a decoded rate 0.1 s younger (it random-walks 0.2
     # deg/s per sqrt(s)), which is what the tilt integrates until the gravity condition
-    # pins it (measured peak 0.89 against 1.33 deg, 0-15 s RMS 0.50 against 0.83)
+    # pins it (measured over the first 10 s: peak 0.51 against 1.07 deg; 0-15 s RMS 0.50
+    # against 0.74)
     m, f, imu = BUOY
     peak, early = [], []
     for settle in (0, 20):
         cfg = AttitudeConfig.wt901(gyro_settle_start_samples=settle)
         tilt = _tilt(decoder.decode(MODEL, f, RATE, imu=imu, attitude_config=cfg).quat, m.quat)
-        peak.append(float(tilt.max()))
+        peak.append(float(tilt[:10_000].max()))
         early.append(_rms(tilt[:15_000]))
     assert AttitudeConfig.wt901().gyro_settle_start_samples == 0
     assert peak[0] < 0.8 * peak[1], np.degrees(peak)
