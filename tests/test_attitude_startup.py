@@ -88,6 +88,12 @@ def test_gyro_used_from_a_fresh_streams_first_sample_shrinks_the_transient() -> 
     assert AttitudeConfig().gyro_settle_start_samples is None  # the default: unchanged
     with pytest.raises(ValueError, match="gyro_settle_start_samples"):
         AttitudeConfig(gyro_settle_start_samples=-1)
+    # the presets' motion variances at their upper bound (the buoy's z0 margin, 600 s in
+    # the bench); the default takes them as learnt
+    assert AttitudeConfig().variance_margin == 0.0
+    assert AttitudeConfig.wt901().variance_margin == AttitudeConfig.table3_dph().variance_margin
+    with pytest.raises(ValueError, match="variance_margin"):
+        AttitudeConfig(variance_margin=-1.0)
 
 
 def test_start_up_sigma_only_mode_is_validated_and_snapshotted() -> None:
