@@ -211,6 +211,46 @@ def _sigmas(p, gu, s, q_rate):  # type: ignore[no-untyped-def]  # pragma: no cov
 
 
 @_jit
+def _times_h(m, h_idx, h_val, nh, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """(m h over the active states, h^T m h) for a sparse row h (h_val on h_idx[:nh])."""
+    mh = np.zeros(m.shape[0])
+    for a_ in range(na):
+        i = act[a_]
+        acc = 0.0
+        for t in range(nh):
+            acc += m[i, h_idx[t]] * h_val[t]
+        mh[i] = acc
+    hmh = 0.0
+    for t in range(nh):
+        hmh += h_val[t] * mh[h_idx[t]]
+    return mh, hmh
+
+
+@_jit
+def _sandwich(m, nz_col, nz_val, nz_n, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """m = F m F^T in place over the active states, F given by its sparse rows (about 150
+    non-zeros of 2025: ~2 n nnz operations); symmetric: the upper triangle, mirrored."""
+    n = m.shape[0]
+    fm = np.zeros((n, n))
+    for a_ in range(na):
+        i = act[a_]
+        for t in range(nz_n[i]):
+            k, fik = nz_col[i, t], nz_val[i, t]
+            for b_ in range(na):
+                j = act[b_]
+                fm[i, j] += fik * m[k, j]
+    for a_ in range(na):
+        i = act[a_]
+        for b_ in range(a_, na):
+            j = act[b_]
+            acc_ = 0.0
+            for t in range(nz_n[j]):
+                acc_ += fm[i, nz_col[j, t]] * nz_val[j, t]
+            m[i, j] = acc_
+            m[j, i] = acc_
+
+
+@_jit
 def _scalar_update(p, dx, h_idx, h_val, nh, innov, r, k_mask, no_yaw, gu, bv, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
     """One scalar measurement z = sum h_val[i] x[h_idx[i]] + noise(r), innovation
     `innov` (against the current dx). The gain is multiplied by k_mask (N_ERR,); with
@@ -223,16 +263,7 @@ def _scalar_update(p, dx, h_idx, h_val, nh, innov, r, k_mask, no_yaw, gu, bv, ac
     the gyro bias before any gyro sample, the unused motion state of order 3).
     Returns False (no change) when the innovation variance is not positive."""
     n = p.shape[0]
-    ph = np.zeros(n)
-    for a_ in range(na):
-        i = act[a_]
-        acc = 0.0
-        for t in range(nh):
-            acc += p[i, h_idx[t]] * h_val[t]
-        ph[i] = acc
-    hph = 0.0
-    for t in range(nh):
-        hph += h_val[t] * ph[h_idx[t]]
+    ph, hph = _times_h(p, h_idx, h_val, nh, act, na)
     sv = hph + r
     if not (sv > 0.0):
         return False
@@ -277,16 +308,8 @@ def _gain(p, h_idx, h_val, nh, r, mode, gu, bv, act, na, k):  # type: ignore[no-
     """k (N_ERR,): the gain the filter's scalar update takes from P (as _scalar_update and
     _yaw_update; mode 0: optimal, 1: vertical parts removed (no_yaw), 2: attitude, rate and
     biases only, projected on the vertical (the magnetometer)); zeros if not applied."""
-    ph = np.zeros(p.shape[0])
-    for a_ in range(na):
-        i = act[a_]
-        acc = 0.0
-        for t in range(nh):
-            acc += p[i, h_idx[t]] * h_val[t]
-        ph[i] = acc
-    sv = r
-    for t in range(nh):
-        sv += h_val[t] * ph[h_idx[t]]
+    ph, hph = _times_h(p, h_idx, h_val, nh, act, na)
+    sv = hph + r
     k[:] = 0.0
     if not (sv > 0.0):
         return
@@ -306,16 +329,8 @@ def _excess_update(d, k, h_idx, h_val, nh, dr, act, na):  # type: ignore[no-unty
     """D = P_reported - P through a scalar update with the filter's gain k, whose true
     noise exceeds the one the gain assumed by dr: (I - k h^T) D (I - k h^T)^T + dr k k^T
     (both covariances take the same Joseph update; P's own noise cancels)."""
-    dh = np.zeros(d.shape[0])
-    for a_ in range(na):
-        i = act[a_]
-        acc = 0.0
-        for t in range(nh):
-            acc += d[i, h_idx[t]] * h_val[t]
-        dh[i] = acc
-    c = dr
-    for t in range(nh):
-        c += h_val[t] * dh[h_idx[t]]
+    dh, hdh = _times_h(d, h_idx, h_val, nh, act, na)
+    c = hdh + dr
     for a_ in range(na):
         i = act[a_]
         for b_ in range(na):
@@ -623,23 +638,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
                 nz_col[i, nz_n[i]] = k
                 nz_val[i, nz_n[i]] = f[i, k]
                 nz_n[i] += 1
-    fp = np.zeros((n, n))
-    for a_ in range(na):
-        i = act[a_]
-        for t in range(nz_n[i]):
-            k, fik = nz_col[i, t], nz_val[i, t]
-            for b_ in range(na):
-                j = act[b_]
-                fp[i, j] += fik * p[k, j]
-    for a_ in range(na):  # symmetric: the upper triangle, mirrored
-        i = act[a_]
-        for b_ in range(a_, na):
-            j = act[b_]
-            acc_ = 0.0
-            for t in range(nz_n[j]):
-                acc_ += fp[i, nz_col[j, t]] * nz_val[j, t]
-            p[i, j] = acc_
-            p[j, i] = acc_
+    _sandwich(p, nz_col, nz_val, nz_n, act, na)
     # Q
     for i in range(3):
         p[TH + i, TH + i] += q_a * T * T * T / 3.0
@@ -676,23 +675,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     dmat = s[S_D:S_D + n * n].reshape((n, n)) if d_on else np.zeros((1, 1))
     kbuf = np.zeros(n)
     if d_on:
-        fd = np.zeros((n, n))
-        for a_ in range(na):
-            i = act[a_]
-            for t in range(nz_n[i]):
-                k, fik = nz_col[i, t], nz_val[i, t]
-                for b_ in range(na):
-                    j = act[b_]
-                    fd[i, j] += fik * dmat[k, j]
-        for a_ in range(na):
-            i = act[a_]
-            for b_ in range(a_, na):
-                j = act[b_]
-                acc_ = 0.0
-                for t in range(nz_n[j]):
-                    acc_ += fd[i, nz_col[j, t]] * nz_val[j, t]
-                dmat[i, j] = acc_
-                dmat[j, i] = acc_
+        _sandwich(dmat, nz_col, nz_val, nz_n, act, na)
     # -- measurements (sequential scalar updates on the error state dx)
     r_last = np.empty(9)
     _rot(chain, r_last)
