@@ -696,10 +696,10 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     if cfg[C_WARM] > 0.0 and s[S_T] < cfg[C_WARM]:
         warm = cfg[C_WARM_GAIN] * (1.0 - s[S_T] / cfg[C_WARM])
     # C_WARM_SIGMA: the gains keep the model's noise, the misfit goes to D only. Its size
-    # there: the learnt variances are uncertain while the moments are young, relative
-    # variance YOUNG / n for n independent samples (n: the stream time over the band's
-    # correlation time pi tau), times the gain; so a fast motion is learnt (and the
-    # misfit gone) in seconds, a wave buoy's in a minute.
+    # there: moments learnt from n independent samples have a relative variance YOUNG / n
+    # (n: the stream time over the motion's correlation time pi std v / std a), times the
+    # gain, of the innovation variance the gain assumed; so a fast motion leaves its
+    # youth in seconds, a wave buoy in minutes (docs/decoder.md, "Start-up").
     sig_only = cfg[C_WARM_SIGMA] > 0.0
     warm_r = 0.0 if sig_only else warm
     young = np.zeros(3)  # per axis
