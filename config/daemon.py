@@ -57,6 +57,9 @@ class DecoderSection:
     tare_seconds: float = 0.0  # seconds at rest averaged for the tare at start; 0 = off
     view_rate_hz: float = 50.0  # per-sample JSON view topic rate (<= 200)
     attitude: str = "fused"  # "fused" (gyro and gravity updates) or "integrate" (forces only)
+    # The fused filter's updates per second, at any sample rate (AttitudeConfig.update_hz:
+    # 20 = every 50 samples at 1 kHz, every 10,000 at 200 kHz; docs/decoder.md).
+    attitude_update_hz: float = 20.0
     # Longest a force block is held for the IMU samples of its time span (see
     # docs/decode-service.md: the acquire loop's 50 ms poll, a 20 ms IMU batch and the USB
     # serial latency timer, ~16 ms, add up to ~90 ms in the worst case).
@@ -231,6 +234,9 @@ def _decoder_checks(d: DecoderSection, errors: list[str]) -> None:
     """The decoder section's IMU, attitude and continuity keys."""
     if d.attitude not in ("fused", "integrate"):
         errors.append(f"decoder.attitude: expected 'fused' or 'integrate', got {d.attitude!r}")
+    if not (math.isfinite(d.attitude_update_hz) and 0 < d.attitude_update_hz <= 1000):
+        errors.append(f"decoder.attitude_update_hz: expected a number in (0, 1000] (updates "
+                      f"per second), got {d.attitude_update_hz!r}")
     for key in ("imu_wait_ms", "imu_gap_ms"):
         v = getattr(d, key)
         if not (math.isfinite(v) and 0 <= v <= 10_000):

@@ -5,9 +5,11 @@
   noise-free forces (the paper's figures, `sixaxis demo`); with noisy forces it
   random-walks (error ~ t^1.5).
 - "fused" (`FusedIntegrator`): the same integrator propagates the nominal orientation and
-  body rate per sample; a multiplicative error-state Kalman filter, updated every
-  `AttitudeConfig.update_every` samples (aligned to the stream's sample indices, so the
-  result does not depend on how the stream is split into blocks), corrects it from
+  body rate per sample; a multiplicative error-state Kalman filter, updated
+  `AttitudeConfig.update_hz` times a second (20: every 50 samples at 1 kHz, every 10,000
+  at 200 kHz; resolved to whole samples of the stream's rate and aligned to the stream's
+  sample indices, so the result does not depend on how the stream is split into blocks;
+  `update_every` fixes the samples instead), corrects it from
   (1) the ground-frame velocity integrated from the sensor's own specific force (the
   ground-frame acceleration R f + g has no long-term mean: tilt), (2) the reference IMU's
   gyro (through a model of its low-pass, saturation and bias) and (3) its magnetometer
@@ -88,7 +90,12 @@ class AttitudeConfig:
     the forces need no tuning (measured online from the compatibility residuals).
     """
 
-    update_every: int = 50  # samples between filter updates (50 ms at 1 kHz)
+    # Filter updates per second, resolved to round(rate / update_hz) samples of the stream
+    # (20 Hz: 50 samples at 1 kHz, 10,000 at 200 kHz). Every term of an update is
+    # integrated over its time span, so the accuracy is that of the interval, not of the
+    # samples in it, while the CPU of the updates grows with their number (BENCHMARKS.md).
+    update_hz: float = 20.0
+    update_every: int | None = None  # samples between updates: overrides update_hz if set
     # reference IMU
     imu_rate_hz: float = 200.0  # rate of the IMU's samples (its internal low-pass runs there)
     imu_bandwidth_hz: float = 20.0  # Table 3: measurement bandwidth (Butterworth corner)
@@ -200,8 +207,15 @@ class AttitudeConfig:
         return makers[imu_model](**changes)  # type: ignore[operator]
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.update_every, int) and self.update_every >= 1):
-            raise ValueError(f"update_every must be an integer >= 1, got {self.update_every!r}")
+        if self.update_every is not None and not (
+                isinstance(self.update_every, int) and not isinstance(self.update_every, bool)
+                and self.update_every >= 1):
+            raise ValueError(f"update_every must be None or an integer >= 1, "
+                             f"got {self.update_every!r}")
+        u = self.update_hz
+        if isinstance(u, bool) or not isinstance(u, int | float) or not (
+                math.isfinite(u) and u > 0):
+            raise ValueError(f"update_hz must be a finite number > 0, got {u!r}")
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name == "velocity_time_bounds":
@@ -221,9 +235,20 @@ class AttitudeConfig:
         if self.imu_filter_order < 0:
             raise ValueError(f"imu_filter_order must be >= 0, got {self.imu_filter_order}")
 
+    def samples_per_update(self, rate_hz: float) -> int:
+        """Samples between filter updates at this sample rate: update_every if set, else
+        round(rate_hz / update_hz) (ValueError if that is less than one sample)."""
+        if self.update_every is not None:
+            return self.update_every
+        k = round(rate_hz / self.update_hz)
+        if k < 1:
+            raise ValueError(f"update_hz {self.update_hz:g} is above the sample rate "
+                             f"{rate_hz:g} Hz: at most one update per sample")
+        return int(k)
+
     def vector(self, rate: float, alpha_w2: float, force_w2: float, has_sos: bool) -> F64:
         c = np.zeros(fk.N_CFG)
-        c[fk.C_K] = self.update_every
+        c[fk.C_K] = self.samples_per_update(rate)
         c[fk.C_RATE] = rate
         c[fk.C_IMU_DT] = 1.0 / self.imu_rate_hz
         c[fk.C_GYRO_LIMIT] = self.gyro_range_margin * self.gyro_range_dps * DEG
@@ -291,6 +316,7 @@ class FusedIntegrator(Magnus4Integrator):
         self.config = config if config is not None else AttitudeConfig()
         cfg = self.config
         self.rate = float(rate_hz)
+        self.update_every = cfg.samples_per_update(self.rate)  # resolved: samples per update
         g = np.asarray(gravity, dtype=float)
         gn = float(np.linalg.norm(g))
         if not gn > 0:
@@ -485,8 +511,8 @@ class FusedIntegrator(Magnus4Integrator):
         return {
             "version": STATE_VERSION,
             "rate_hz": self.rate,
-            "update_every": self.config.update_every,
-            "phase": int((self.offset + self.done - 1) % self.config.update_every),
+            "update_every": self.update_every,  # resolved (samples), whatever set it
+            "phase": int((self.offset + self.done - 1) % self.update_every),
             "p": self.p.tolist(),
             "s": [float(v) if math.isfinite(v) else None for v in s],
             "acc": self.acc.tolist(),
@@ -508,9 +534,12 @@ class FusedIntegrator(Magnus4Integrator):
             if int(state["version"]) != STATE_VERSION:
                 raise ValueError(f"attitude state version {state['version']!r} not supported")
             if float(state["rate_hz"]) != self.rate or \
-                    int(state["update_every"]) != self.config.update_every:
-                raise ValueError("attitude state from a stream with another rate or "
-                                 "update_every")
+                    int(state["update_every"]) != self.update_every:
+                raise ValueError(
+                    f"attitude state from a stream with another rate or update interval "
+                    f"({float(state['rate_hz']):g} Hz, an update every "
+                    f"{int(state['update_every'])} samples; this stream: {self.rate:g} Hz, "
+                    f"every {self.update_every})")
             p = np.array(state["p"], dtype=float)
             s = np.array([math.nan if v is None else v for v in state["s"]], dtype=float)
             acc = np.array(state["acc"], dtype=float)

@@ -227,7 +227,8 @@ class DecodeService:
             self.attitude = "integrate"
         d = cfg.decoder
         changes: dict[str, Any] = {"imu_rate_hz": d.imu_rate_hz,
-                                   "imu_bandwidth_hz": d.imu_bandwidth_hz}
+                                   "imu_bandwidth_hz": d.imu_bandwidth_hz,
+                                   "update_hz": d.attitude_update_hz}
         if d.imu_gyro_range_dps > 0:
             changes["gyro_range_dps"] = d.imu_gyro_range_dps
         self.attitude_config = decoder.AttitudeConfig.for_imu(d.imu_model, **changes)
@@ -347,7 +348,7 @@ class DecodeService:
         try:
             stream.set_state(carry.quat, carry.body_rate, attitude_state=state,
                              gap_s=carry.gap_s)
-        except ValueError as exc:  # e.g. a checkpoint of another update_every
+        except ValueError as exc:  # e.g. a checkpoint of another rate or update interval
             log.warning("the fused filter cannot continue from its saved state (%s): "
                         "starting it afresh, attitude not trusted", exc)
             stream.set_state(carry.quat, carry.body_rate)
