@@ -10,11 +10,21 @@ several repeats; the numba kernel's first-call compile time (in a fresh process,
 without numba's on-disk cache); a baseline measured in the same run (the linear part alone: the
 forces times a 12x6 matrix, in the same blocks); the paper's own figure (60 s at
 500 Hz decoded in 1.03 s); and the FDE for 3 s at 1 kHz (paper: 0.09 s).
+
+    .venv/bin/python bench/bench_decode.py --fused [--rate 1000] [--block 1000]
+
+instead measures the fused attitude estimator (issue 7: >= 1 M samples/s per core in
+blocks of 1000): StreamDecoder in blocks of --block on --seconds of the paper motion
+with the sim:// DAQ's 0.2 mV noise, for each tuning preset (default AttitudeConfig()
+without and with the simulated Table-3 IMU, AttitudeConfig.wt901() with the WT901 IMU,
+table3_dph() with its IMU; each preset at its default update interval), interleaved
+with "integrate" on the same forces, process CPU time, medians over --repeats rounds.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import platform
 import statistics
@@ -64,7 +74,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--seconds", type=float, default=60.0, help="decoded duration, s")
     parser.add_argument("--out", type=Path, help="also write the markdown report here")
+    parser.add_argument("--fused", action="store_true",
+                        help="the fused attitude presets against integrate instead")
+    parser.add_argument("--rate", type=float, default=1000.0, help="--fused: sample rate, Hz")
+    parser.add_argument("--block", type=int, default=BLOCK, help="--fused: samples per push")
+    parser.add_argument("--presets", default=",".join(FUSED_PRESETS),
+                        help="--fused: comma-separated presets to run")
     args = parser.parse_args(argv)
+    if args.fused:
+        return fused_main(args)
 
     model = load_model("paper-sim")
     rate = 1000.0
@@ -150,6 +168,91 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     if args.out:
         args.out.write_text(_document(text))
+    return 0
+
+
+# label -> (AttitudeConfig preset, simulated IMU error model or None)
+FUSED_PRESETS: dict[str, tuple[str, str | None]] = {
+    "default-noimu": ("table3", None),
+    "default-table3": ("table3", "table3"),
+    "wt901": ("wt901", "wt901"),
+    "table3-dph": ("table3-dph", "table3-dph"),
+}
+
+
+def fused_main(args: argparse.Namespace) -> int:
+    """Fused throughput per preset against integrate, in the same run (interleaved)."""
+    from daq.charge_amp import ChargeAmpParams
+    from decoder import AttitudeConfig, ImuInput
+    from imu.sim import ImuErrorModel, ImuSimulator
+
+    names = [k for k in args.presets.split(",") if k]
+    for k in names:
+        if k not in FUSED_PRESETS:
+            raise SystemExit(f"--presets: unknown {k!r} (known: {', '.join(FUSED_PRESETS)})")
+    model = load_model("paper-sim")
+    rate, block = float(args.rate), int(args.block)
+    motion = simulate(SCENARIOS["paper-table1"], rate, args.seconds)
+    forces = forward_forces(model, motion.acc, motion.eps, motion.quat)
+    noise_n = 0.0002 / ChargeAmpParams().v_per_n  # as sim:// (0.2 mV at the amplifier)
+    forces += np.random.default_rng(1).normal(0.0, noise_n, forces.shape)
+    n = forces.shape[0]
+    imu_motion = simulate(SCENARIOS["paper-table1"], 200.0, args.seconds)
+    imus: dict[str, tuple[np.ndarray, ...]] = {}
+    for _label, (_preset, kind) in FUSED_PRESETS.items():
+        if kind is not None and kind not in imus:
+            o = ImuSimulator(200.0, ImuErrorModel.preset(kind), seed=1).apply(imu_motion)
+            imus[kind] = (o.t, o.gyro, o.acc, o.mag)
+
+    def job(label: str) -> Callable[[], None]:
+        preset, kind = FUSED_PRESETS.get(label, ("", None))
+        att = "integrate" if label == "integrate" else "fused"
+        cfg = AttitudeConfig.for_imu(preset) if att == "fused" else None
+        # the IMU samples of each block, cut beforehand (as the decode service gets them)
+        parts: list[ImuInput | None] = [None] * ((n + block - 1) // block)
+        if kind is not None:
+            t, gyro, acc, mag = imus[kind]
+            edges = np.searchsorted(t * rate, np.arange(0, n + block, block) - 0.5)
+            parts = [ImuInput(t[a:b], gyro[a:b], acc[a:b], mag[a:b])
+                     for a, b in itertools.pairwise(edges.tolist())][:len(parts)]
+
+        def run() -> None:
+            dec = StreamDecoder(model, rate, attitude=att, attitude_config=cfg)
+            for c, i in enumerate(range(0, n, block)):
+                dec.push(forces[i:i + block], imu=parts[c])
+            dec.flush()
+        return run
+
+    labels = ["integrate", *names]
+    jobs = {k: job(k) for k in labels}
+    for fn in jobs.values():
+        fn()  # compile / warm caches
+    cpu: dict[str, list[float]] = {k: [] for k in labels}
+    for _ in range(args.repeats):  # interleaved: every estimator sees the same load
+        for k in labels:
+            c0 = time.process_time()
+            jobs[k]()
+            cpu[k].append(time.process_time() - c0)
+    med = {k: statistics.median(v) for k, v in cpu.items()}
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"`.venv/bin/python bench/bench_decode.py --fused --rate {rate:g} --block {block} "
+          f"--seconds {args.seconds:g} --repeats {args.repeats}`: {n:,} samples of paper-table1 "
+          f"at {rate:g} Hz, 0.2 mV noise, blocks of {block}, process CPU, median of "
+          f"{args.repeats} interleaved rounds (min-max in brackets), one core, load average "
+          f"{load:.2f} at the end")
+    print()
+    print("| attitude | samples / update | CPU (s) | M samples/s | CPU per s of data | "
+          "/ integrate |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for k in labels:
+        preset = FUSED_PRESETS[k][0] if k in FUSED_PRESETS else ""
+        every = AttitudeConfig.for_imu(preset).samples_per_update(rate) \
+            if preset and hasattr(AttitudeConfig, "samples_per_update") else (
+                AttitudeConfig.for_imu(preset).update_every if preset else "-")
+        t = med[k]
+        print(f"| {k} | {every} | {t:.3f} [{min(cpu[k]):.3f}-{max(cpu[k]):.3f}] | "
+              f"{n / t / 1e6:.2f} | {t / (n / rate) * 1e3:.1f} ms | "
+              f"{t / med['integrate']:.2f} |")
     return 0
 
 

@@ -331,13 +331,32 @@ def _expm_companion(c, order4, t, out):  # type: ignore[no-untyped-def]  # pragm
         nrm *= 0.5
         sq += 1
     a *= t / (2.0 ** sq)
+    # 4 x 4 products in loops: `@` here is a BLAS call with its own arrays each time,
+    # ~9 us per expm against ~1 us (it ran up to six times an update)
     term = np.eye(4)
     res = np.eye(4)
+    tmp = np.empty((4, 4))
     for k in range(1, 11):
-        term = term @ a / k
-        res += term
+        for i in range(4):
+            for j in range(4):
+                v = 0.0
+                for e in range(4):
+                    v += term[i, e] * a[e, j]
+                tmp[i, j] = v
+        for i in range(4):
+            for j in range(4):
+                term[i, j] = tmp[i, j] / k
+                res[i, j] += term[i, j]
     for _ in range(sq):
-        res = res @ res
+        for i in range(4):
+            for j in range(4):
+                v = 0.0
+                for e in range(4):
+                    v += res[i, e] * res[e, j]
+                tmp[i, j] = v
+        for i in range(4):
+            for j in range(4):
+                res[i, j] = tmp[i, j]
     out[:, :] = res
 
 
@@ -475,6 +494,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     osc = np.empty((2, 3, 4, 4))  # per band and axis: F of (w, z, y, u)
     qm = np.empty((2, 3, 4, 4))  # per band and axis: Q
     sig = np.empty((4, 4))
+    fs_ = np.empty((4, 4))
     order4 = cfg[C_ORDER] > 3.5
     comp = np.zeros(4)
     for b in range(nb):
@@ -504,7 +524,12 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
             _companion(1.0 / s[k_tau + i], zeta, o4, comp)
             _expm_companion(comp, o4, T, osc[b, i])
             fo = osc[b, i]
-            fs_ = fo @ sig
+            for r_ in range(4):  # fs_ = fo @ sig (a loop: no BLAS call on 4 x 4)
+                for c_ in range(4):
+                    v = 0.0
+                    for k_ in range(4):
+                        v += fo[r_, k_] * sig[k_, c_]
+                    fs_[r_, c_] = v
             for r_ in range(4):
                 for c_ in range(4):
                     acc_q = sig[r_, c_]
