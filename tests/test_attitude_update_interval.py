@@ -58,7 +58,8 @@ def test_a_time_interval_gives_the_same_tilt_at_two_rates() -> None:
     """Same motion, the same noise density (per-sample noise x sqrt(rate ratio)), 20 s
     without IMU: the tilt error on the common 1 kHz grid of sample times agrees within
     30 % RMS at 1 and 10 kHz (one update every 50 and every 500 samples). Measured (seed
-    3): 0.344 / 0.335 deg. BENCHMARKS.md has 200 kHz."""
+    3): 0.486 / 0.408 deg (every 50 samples at 10 kHz, 200 updates a second: 0.393).
+    BENCHMARKS.md has 200 kHz."""
     seconds = 20.0
     tilt = {}
     for rate in (1000.0, 10000.0):
