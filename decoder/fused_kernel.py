@@ -20,7 +20,8 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 from decoder.kernel import magnus4_block
 
@@ -143,6 +144,18 @@ C_BANDS = 31  # 1 or 2 motion bands per ground axis
 C_WARM = 32  # s: start-up time over which the gravity condition's noise is inflated
 C_WARM_GAIN = 33  # inflation at the start, in units of the model's own variance
 N_CFG = 34
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """a * b + c rounded once (llvm.fma): the 4 x 4 products below in loops round as
+    the BLAS call they replace did (OpenBLAS's FMA kernel: bit for bit, checked on 20,000
+    random products), so the filter's output did not change."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        return builder.fma(*args)
+    return sig, codegen
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -331,17 +344,17 @@ def _expm_companion(c, order4, t, out):  # type: ignore[no-untyped-def]  # pragm
         nrm *= 0.5
         sq += 1
     a *= t / (2.0 ** sq)
-    # 4 x 4 products in loops: `@` here is a BLAS call with its own arrays each time,
-    # ~9 us per expm against ~1 us (it ran up to six times an update)
+    # 4 x 4 products in loops: `@` here was a BLAS call with its own arrays each time,
+    # ~9 us per expm against ~1 us (it runs up to six times an update)
     term = np.eye(4)
     res = np.eye(4)
     tmp = np.empty((4, 4))
     for k in range(1, 11):
         for i in range(4):
             for j in range(4):
-                v = 0.0
-                for e in range(4):
-                    v += term[i, e] * a[e, j]
+                v = term[i, 0] * a[0, j]
+                for e in range(1, 4):
+                    v = _fma(term[i, e], a[e, j], v)
                 tmp[i, j] = v
         for i in range(4):
             for j in range(4):
@@ -350,9 +363,9 @@ def _expm_companion(c, order4, t, out):  # type: ignore[no-untyped-def]  # pragm
     for _ in range(sq):
         for i in range(4):
             for j in range(4):
-                v = 0.0
-                for e in range(4):
-                    v += res[i, e] * res[e, j]
+                v = res[i, 0] * res[0, j]
+                for e in range(1, 4):
+                    v = _fma(res[i, e], res[e, j], v)
                 tmp[i, j] = v
         for i in range(4):
             for j in range(4):
@@ -524,11 +537,11 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
             _companion(1.0 / s[k_tau + i], zeta, o4, comp)
             _expm_companion(comp, o4, T, osc[b, i])
             fo = osc[b, i]
-            for r_ in range(4):  # fs_ = fo @ sig (a loop: no BLAS call on 4 x 4)
+            for r_ in range(4):  # fs_ = fo @ sig (a loop, rounded as BLAS: _fma)
                 for c_ in range(4):
-                    v = 0.0
-                    for k_ in range(4):
-                        v += fo[r_, k_] * sig[k_, c_]
+                    v = fo[r_, 0] * sig[0, c_]
+                    for k_ in range(1, 4):
+                        v = _fma(fo[r_, k_], sig[k_, c_], v)
                     fs_[r_, c_] = v
             for r_ in range(4):
                 for c_ in range(4):
