@@ -45,7 +45,8 @@ IMU_RATE = 200.0
 
 
 def run(scenario: str, rate: float, seconds: float, noise_v: float, same_density: bool,
-        imu_model: str | None, seed: int, update_hz: float) -> dict[str, float]:
+        imu_model: str | None, seed: int, update_hz: float,
+        update_every: int | None = None) -> dict[str, float]:
     """Streams `seconds` of `scenario` at `rate` through the fused decoder; the figures."""
     model = load_model("paper-sim")
     step = round(rate / GRID_HZ)
@@ -54,7 +55,8 @@ def run(scenario: str, rate: float, seconds: float, noise_v: float, same_density
     noise_n = noise_v / ChargeAmpParams().v_per_n
     if same_density:
         noise_n *= math.sqrt(rate / GRID_HZ)
-    cfg = AttitudeConfig.for_imu(imu_model or "table3", update_hz=update_hz)
+    cfg = AttitudeConfig.for_imu(imu_model or "table3", update_hz=update_hz,
+                                 update_every=update_every)
     dec = decoder.StreamDecoder(model, rate, attitude="fused", attitude_config=cfg)
     imu = None
     if imu_model is not None:
@@ -123,13 +125,17 @@ def main() -> int:
     ap.add_argument("--imu", default="none,table3",
                     help="comma-separated: none (no IMU) and/or imu.sim error models")
     ap.add_argument("--update-hz", type=float, default=20.0)
+    ap.add_argument("--update-every", type=int, default=None,
+                    help="samples per update instead (the former interval: 50)")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     if args.seconds < 20:
         ap.error("--seconds: at least 20 (the errors are taken after 5 s, da on the last 10)")
     print(f"`.venv/bin/python bench/bench_update_interval.py --rates "
           f"{' '.join(f'{r:g}' for r in args.rates)} --seconds {args.seconds:g} --scenario "
-          f"{args.scenario} --imu {args.imu}{' --same-density' if args.same_density else ''}`")
+          f"{args.scenario} --imu {args.imu}{' --same-density' if args.same_density else ''}"
+          f"{f' --update-every {args.update_every}' if args.update_every else ''}"
+          f"{f' --seed {args.seed}' if args.seed != 1 else ''}`")
     print()
     print("| IMU | rate | samples / update | noise mN/branch | da x0 | da y0 | da z0 (last 10 s) "
           "| tilt RMS / max | tilt sigma | yaw RMS / max | decode CPU / s of data |")
@@ -140,7 +146,7 @@ def main() -> int:
         imu_model = None if kind == "none" else kind
         for rate in args.rates:
             r = run(args.scenario, rate, args.seconds, args.noise, args.same_density,
-                    imu_model, args.seed, args.update_hz)
+                    imu_model, args.seed, args.update_hz, args.update_every)
             print(f"| {kind} | {rate:g} | {r['k']:g} | {r['noise_mn']:.3g} | {r['da0']:.3g} | "
                   f"{r['da1']:.3g} | {r['da2']:.3g} | {r['tilt_rms']:.3g} / {r['tilt_max']:.3g} "
                   f"| {r['sig_tilt']:.3g} | {r['yaw_rms']:.3g} / {r['yaw_max']:.3g} | "
