@@ -146,8 +146,7 @@ C_WARM_GAIN = 33  # inflation at the start, in units of the model's own variance
 N_CFG = 34
 
 
-@intrinsic
-def _fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+def _fma_intrinsic(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # pragma: no cover
     """a * b + c rounded once (llvm.fma): the 4 x 4 products below in loops round as
     the BLAS call they replace did (OpenBLAS's FMA kernel: bit for bit, checked on 20,000
     random products), so the filter's output did not change."""
@@ -156,6 +155,9 @@ def _fma(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # pragma: no cove
     def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
         return builder.fma(*args)
     return sig, codegen
+
+
+_fma: Any = intrinsic(_fma_intrinsic)  # called as _fma(a, b, c) in compiled code
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
