@@ -135,6 +135,7 @@ def main() -> int:
           f"{' '.join(f'{r:g}' for r in args.rates)} --seconds {args.seconds:g} --scenario "
           f"{args.scenario} --imu {args.imu}{' --same-density' if args.same_density else ''}"
           f"{f' --update-every {args.update_every}' if args.update_every else ''}"
+          f"{f' --update-hz {args.update_hz:g}' if args.update_hz != 20 else ''}"
           f"{f' --seed {args.seed}' if args.seed != 1 else ''}`")
     print()
     print("| IMU | rate | samples / update | noise mN/branch | da x0 | da y0 | da z0 (last 10 s) "
