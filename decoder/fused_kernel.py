@@ -328,6 +328,17 @@ def _motion_model(w0, zeta, su2, order4, sig):  # type: ignore[no-untyped-def]  
         sig[1, 3] = sig[3, 1] = -sig[2, 2]
 
 
+@_jit_inline
+def _mul4(a, b, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """out = a @ b for 4 x 4 arrays (out distinct), in loops rounded as the BLAS call did."""
+    for i in range(4):
+        for j in range(4):
+            v = a[i, 0] * b[0, j]
+            for e in range(1, 4):
+                v = _fma(a[i, e], b[e, j], v)
+            out[i, j] = v
+
+
 @_jit
 def _expm_companion(c, order4, t, out):  # type: ignore[no-untyped-def]  # pragma: no cover
     """expm(A t) (4, 4) of the motion's companion matrix on (w, z, y, u) (order 3: w
@@ -352,23 +363,13 @@ def _expm_companion(c, order4, t, out):  # type: ignore[no-untyped-def]  # pragm
     res = np.eye(4)
     tmp = np.empty((4, 4))
     for k in range(1, 11):
-        for i in range(4):
-            for j in range(4):
-                v = term[i, 0] * a[0, j]
-                for e in range(1, 4):
-                    v = _fma(term[i, e], a[e, j], v)
-                tmp[i, j] = v
+        _mul4(term, a, tmp)
         for i in range(4):
             for j in range(4):
                 term[i, j] = tmp[i, j] / k
                 res[i, j] += term[i, j]
     for _ in range(sq):
-        for i in range(4):
-            for j in range(4):
-                v = res[i, 0] * res[0, j]
-                for e in range(1, 4):
-                    v = _fma(res[i, e], res[e, j], v)
-                tmp[i, j] = v
+        _mul4(res, res, tmp)
         for i in range(4):
             for j in range(4):
                 res[i, j] = tmp[i, j]
@@ -539,12 +540,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
             _companion(1.0 / s[k_tau + i], zeta, o4, comp)
             _expm_companion(comp, o4, T, osc[b, i])
             fo = osc[b, i]
-            for r_ in range(4):  # fs_ = fo @ sig (a loop, rounded as BLAS: _fma)
-                for c_ in range(4):
-                    v = fo[r_, 0] * sig[0, c_]
-                    for k_ in range(1, 4):
-                        v = _fma(fo[r_, k_], sig[k_, c_], v)
-                    fs_[r_, c_] = v
+            _mul4(fo, sig, fs_)  # fs_ = fo @ sig
             for r_ in range(4):
                 for c_ in range(4):
                     acc_q = sig[r_, c_]
