@@ -20,7 +20,8 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 
 from decoder.kernel import magnus4_block
 
@@ -149,6 +150,20 @@ C_WARM_SIGMA = 34  # 1: that inflation enters only the reported sigma (D), not t
 C_SETTLE0 = 35  # as C_SETTLE, at a fresh stream's start (before its first update: at rest)
 C_VAR_MARGIN = 36  # >0: the learnt motion variances at their upper bound (see _update)
 N_CFG = 37
+
+
+def _fma_intrinsic(typingctx, a, b, c):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """a * b + c rounded once (llvm.fma): the 4 x 4 products below in loops round as
+    the BLAS call they replace did (OpenBLAS's FMA kernel: bit for bit, checked on 20,000
+    random products), so the filter's output did not change."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        return builder.fma(*args)
+    return sig, codegen
+
+
+_fma: Any = intrinsic(_fma_intrinsic)  # called as _fma(a, b, c) in compiled code
 
 
 def _jit(fn: Callable[..., Any]) -> Any:
@@ -385,6 +400,17 @@ def _motion_model(w0, zeta, su2, order4, sig):  # type: ignore[no-untyped-def]  
         sig[1, 3] = sig[3, 1] = -sig[2, 2]
 
 
+@_jit_inline
+def _mul4(a, b, out):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """out = a @ b for 4 x 4 arrays (out distinct), in loops rounded as the BLAS call did."""
+    for i in range(4):
+        for j in range(4):
+            v = a[i, 0] * b[0, j]
+            for e in range(1, 4):
+                v = _fma(a[i, e], b[e, j], v)
+            out[i, j] = v
+
+
 @_jit
 def _expm_companion(c, order4, t, out):  # type: ignore[no-untyped-def]  # pragma: no cover
     """expm(A t) (4, 4) of the motion's companion matrix on (w, z, y, u) (order 3: w
@@ -403,13 +429,22 @@ def _expm_companion(c, order4, t, out):  # type: ignore[no-untyped-def]  # pragm
         nrm *= 0.5
         sq += 1
     a *= t / (2.0 ** sq)
+    # 4 x 4 products in loops: `@` here was a BLAS call with its own arrays each time,
+    # ~9 us per expm against ~1 us (it runs up to six times an update)
     term = np.eye(4)
     res = np.eye(4)
+    tmp = np.empty((4, 4))
     for k in range(1, 11):
-        term = term @ a / k
-        res += term
+        _mul4(term, a, tmp)
+        for i in range(4):
+            for j in range(4):
+                term[i, j] = tmp[i, j] / k
+                res[i, j] += term[i, j]
     for _ in range(sq):
-        res = res @ res
+        _mul4(res, res, tmp)
+        for i in range(4):
+            for j in range(4):
+                res[i, j] = tmp[i, j]
     out[:, :] = res
 
 
@@ -567,6 +602,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     osc = np.empty((2, 3, 4, 4))  # per band and axis: F of (w, z, y, u)
     qm = np.empty((2, 3, 4, 4))  # per band and axis: Q
     sig = np.empty((4, 4))
+    fs_ = np.empty((4, 4))
     order4 = cfg[C_ORDER] > 3.5
     comp = np.zeros(4)
     for b in range(nb):
@@ -596,7 +632,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
             _companion(1.0 / s[k_tau + i], zeta, o4, comp)
             _expm_companion(comp, o4, T, osc[b, i])
             fo = osc[b, i]
-            fs_ = fo @ sig
+            _mul4(fo, sig, fs_)  # fs_ = fo @ sig
             for r_ in range(4):
                 for c_ in range(4):
                     acc_q = sig[r_, c_]
