@@ -32,8 +32,14 @@ log = logging.getLogger(__name__)
 
 _Trim = Callable[[int], int]
 
-M_MMAP_THRESHOLD = -3  # glibc's malloc.h
+M_TRIM_THRESHOLD = -1  # glibc's malloc.h
+M_MMAP_THRESHOLD = -3
 MMAP_THRESHOLD = 256 * 1024  # glibc's dynamic threshold starts at 128 KB and rises to 32 MB
+# With the chunk buffers reused (recording.chunks), what is left to churn is the messages
+# (up to a few MB each at 200 kHz): served from the heap, their pages are reused from one
+# message to the next instead of faulted in fresh each time.
+HEAP_MMAP_THRESHOLD = 32 * 1024 * 1024  # glibc's largest (HEAP_MAX_SIZE / 2, 64-bit)
+HEAP_TRIM_THRESHOLD = 64 * 1024 * 1024  # free() leaves the heap's top; trim() returns it
 
 
 def _libc_function(name: str) -> Any:
@@ -79,6 +85,23 @@ def pin_mmap_threshold(nbytes: int = MMAP_THRESHOLD) -> bool:
         return False
     try:
         return bool(fn(M_MMAP_THRESHOLD, int(nbytes)))  # 1 on success
+    except Exception:
+        log.debug("mallopt failed", exc_info=True)
+        return False
+
+
+def pin_thresholds(mmap_bytes: int = HEAP_MMAP_THRESHOLD,
+                   trim_bytes: int = HEAP_TRIM_THRESHOLD) -> bool:
+    """Serve blocks up to `mmap_bytes` from the heap, and let free() give the heap's top
+    back only above `trim_bytes` (both fixed: glibc's dynamic adjustment stops). Meant
+    for a process whose large buffers are kept (recording.chunks), with `trim()` called
+    now and then. True when both were set (glibc), False where unsupported."""
+    fn = _mallopt
+    if fn is None:
+        return False
+    try:
+        return bool(fn(M_MMAP_THRESHOLD, int(mmap_bytes))) and \
+            bool(fn(M_TRIM_THRESHOLD, int(trim_bytes)))
     except Exception:
         log.debug("mallopt failed", exc_info=True)
         return False

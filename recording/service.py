@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from recording import heap
+from recording import chunks, heap
 from recording.writer import Recorder
 from wire import bus, codec
 from wire.messages import TOPIC_DECODED, TOPIC_FORCES, TOPIC_STATUS, Header, Status, now_ns
@@ -123,9 +123,14 @@ class RecorderService:
         (so a loop stuck on a hung disk misses its watchdog), STOPPING=1 at the end.
         """
         notify = notify or (lambda state: None)
-        # This loop is the recorder process: its chunk-sized buffers get their own
-        # mappings from here on, returned when freed (recording.heap; glibc only).
-        heap.pin_mmap_threshold()
+        # This loop is the recorder process (recording.heap; glibc only). With its chunk
+        # buffers reused (recording.chunks), what churns is messages: kept in the heap,
+        # their pages are reused, and the recorder's periodic trim returns what is free.
+        # Without (a future mcap), chunk-sized blocks get their own mappings instead.
+        if self.recorder.buffers is not None and chunks.available():
+            heap.pin_thresholds()
+        else:
+            heap.pin_mmap_threshold()
         notify("READY=1")
         if self.catchup is not None:
             self.catchup.start()  # subscribed already: the live stream waits in the queue

@@ -31,11 +31,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Protocol
 
-import mcap.writer as _mcap_writer
-import zstandard
 from mcap.writer import CompressionType, Writer
 
-from recording import heap
+from recording import chunks, heap
 from wire import codec
 
 log = logging.getLogger(__name__)
@@ -86,56 +84,12 @@ def _name_index(path: Path) -> int:
 COMPRESSIONS: dict[str, CompressionType] = {
     "zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE,
 }
-DEFAULT_ZSTD_LEVEL = 3  # zstandard's own default, what mcap always used
+DEFAULT_ZSTD_LEVEL = chunks.DEFAULT_ZSTD_LEVEL  # zstandard's own default, what mcap used
 ZSTD_LEVELS = range(-7, 23)  # zstd's fast (negative) levels through its maximum
 
-
-class _ZstdShim:
-    """Stands in for the `zstandard` module inside `mcap.writer`, which calls
-    `zstandard.compress(data)` and so fixes the level at 3 (mcap 1.x).
-
-    The level is the one of the Recorder calling into its Writer (`zstd_level` below).
-    One compressor per level and thread is kept and reused: a fresh compression
-    context per chunk (what `zstandard.compress` does) also churns megabytes of heap per
-    second, which fragments it (the recorder's memory grew with it).
-    """
-
-    def __init__(self) -> None:
-        import threading
-
-        self._local = threading.local()
-
-    @property
-    def level(self) -> int:
-        return int(getattr(self._local, "level", DEFAULT_ZSTD_LEVEL))
-
-    @level.setter
-    def level(self, value: int) -> None:
-        self._local.level = int(value)
-
-    def compress(self, data: bytes) -> bytes:
-        cache: dict[int, zstandard.ZstdCompressor] = self._local.__dict__.setdefault(
-            "compressors", {})
-        level = self.level
-        c = cache.get(level)
-        if c is None:
-            c = cache[level] = zstandard.ZstdCompressor(level=level)
-        return bytes(c.compress(data))
-
-    def __getattr__(self, name: str) -> object:  # anything else mcap may use
-        return getattr(zstandard, name)
-
-
-_ZSTD = _ZstdShim()
-if getattr(_mcap_writer, "zstandard", None) is zstandard:
-    setattr(_mcap_writer, "zstandard", _ZSTD)  # noqa: B010 (module attribute swap)
-else:  # a future mcap that no longer calls zstandard.compress: say so, do not break
-    log.warning("mcap.writer does not use zstandard.compress: recorder.zstd_level is ignored")
-
-
-def zstd_level_applies() -> bool:
-    """Whether the mcap writer compresses through the level shim (see _ZstdShim)."""
-    return getattr(_mcap_writer, "zstandard", None) is _ZSTD
+# mcap.writer compresses through recording.chunks' stand-ins for zstandard and lz4: the
+# level of the Recorder calling into its Writer, into that Recorder's reused buffer.
+zstd_level_applies = chunks.zstd_level_applies
 
 
 def flush_chunk(writer: Writer) -> None:
@@ -211,6 +165,8 @@ class Recorder:
         retry_max_s: float = 30.0,
         on_status: StatusCallback | None = None,
         trim_heap: bool = True,
+        trim_seconds: float = 10.0,
+        reuse_buffers: bool = True,
         opener: Opener = _open_exclusive,
         utc_clock: _Clock = time.time_ns,
         mono_clock: _Clock = time.monotonic_ns,
@@ -236,10 +192,17 @@ class Recorder:
         self.retry_min_ns = int(retry_min_s * 1e9)
         self.retry_max_ns = int(retry_max_s * 1e9)
         self.on_status = on_status
-        # After each chunk written, its buffers' pages go back to the OS (recording.heap):
-        # the RSS then stays flat instead of wandering by a few chunk sizes.
+        # Now and then (after a chunk, at most every trim_seconds) and after each file,
+        # the heap's free pages go back to the OS (recording.heap): not after every chunk,
+        # as the freed message buffers would then be faulted in afresh.
         self.trim_heap = trim_heap
+        self.trim_ns = int(trim_seconds * 1e9)
         self.trims = 0  # malloc_trim calls made (0 where the C library has none)
+        self._last_trim_ns: int | None = None  # never yet
+        # Chunks are built, compressed and framed in buffers kept for the recorder's life
+        # (recording.chunks): no chunk-sized allocation per chunk, across files too.
+        self.buffers = chunks.ChunkBuffers() if reuse_buffers else None
+        self.reusing = False  # whether the open file's writer uses them (mcap permitting)
         self._opener = opener
         self._utc = utc_clock
         self._mono = mono_clock
@@ -289,7 +252,7 @@ class Recorder:
                 f.channels[topic] = channel_id
             # Counted before add_message: if it raises, the message is lost with the chunk.
             f.pending += 1
-            _ZSTD.level = self.zstd_level  # add_message may close a full chunk
+            self._select()  # add_message may close a full chunk
             f.writer.add_message(
                 channel_id=channel_id,
                 log_time=log_time,
@@ -333,7 +296,7 @@ class Recorder:
         if f is None:
             return
         try:
-            _ZSTD.level = self.zstd_level
+            self._select()
             f.writer.finish()
             f.stream.flush()
             if self.fsync:
@@ -349,7 +312,7 @@ class Recorder:
             self._fail(exc, self._mono())
             return
         del f  # the writer's summary (an index entry per chunk) is freed here ...
-        self._trim()  # ... and its pages returned
+        self._trim(force=True)  # ... and its pages returned
 
     def __enter__(self) -> Recorder:
         return self
@@ -397,6 +360,7 @@ class Recorder:
             raise OSError(errno.EEXIST, "no free recording name", str(self.directory))
         writer = Writer(stream, chunk_size=self.chunk_size,
                         compression=COMPRESSIONS[self.compression])
+        self.reusing = self.buffers is not None and chunks.install(writer, self.buffers)
         f = _OpenFile(path=path, stream=stream, writer=writer, start_mono_ns=now)
         # The file exists from here on: a failure below leaves it to be salvaged.
         self._file = f
@@ -452,7 +416,7 @@ class Recorder:
             self.close()
 
     def _flush(self, f: _OpenFile, now: int) -> None:
-        _ZSTD.level = self.zstd_level
+        self._select()
         flush_chunk(f.writer)
         f.stream.flush()
         if self.fsync:
@@ -468,10 +432,20 @@ class Recorder:
         f.good_bytes = f.stream.tell()
         self.counters.bytes = self._closed_bytes + f.good_bytes
         if wrote:
-            self._trim()  # a chunk was written: its buffers are free now
+            self._trim()  # a chunk was written: a good moment
 
-    def _trim(self) -> None:
-        if self.trim_heap and heap.trim():
+    def _select(self) -> None:
+        chunks.select(self.zstd_level, self.buffers if self.reusing else None)
+
+    def _trim(self, force: bool = False) -> None:
+        if not self.trim_heap:
+            return
+        now = self._mono()
+        last = self._last_trim_ns
+        if not force and last is not None and now - last < self.trim_ns:
+            return
+        self._last_trim_ns = now
+        if heap.trim():
             self.trims += 1
 
     def _fail(self, exc: OSError, now: int) -> None:

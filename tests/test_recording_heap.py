@@ -121,14 +121,18 @@ def test_a_failing_malloc_trim_never_stops_the_recorder(
 
 
 @pytest.mark.skipif(not GLIBC, reason="malloc_trim is glibc's")
-def test_the_recorder_trims_after_every_chunk_and_at_close(tmp_path: Path) -> None:
-    rec = Recorder(tmp_path, chunk_size=50_000)
-    for i in range(4):
+def test_the_recorder_trims_after_a_chunk_every_trim_seconds_and_at_close(
+        tmp_path: Path) -> None:
+    clock = [10**12]
+    rec = Recorder(tmp_path, chunk_size=50_000, trim_seconds=10.0,
+                   mono_clock=lambda: clock[0])
+    for i in range(9):  # one chunk every 3 s (0 to 24 s): trims at 0, 12 and 24 s
         rec.write(TOPIC_FORCES, codec.encode(synth.force_block(i * 1000, 1000)), 10**18 + i)
-        rec.flush()  # one chunk each
-    assert rec.trims == 4
+        rec.flush()
+        clock[0] += 3 * 10**9
+    assert rec.trims == 3
     rec.close()
-    assert rec.trims == 5
+    assert rec.trims == 4  # a file closed: always
     off = Recorder(tmp_path / "off", trim_heap=False)
     off.write(TOPIC_FORCES, codec.encode(synth.force_block(0, 100)), 10**18)
     off.close()
