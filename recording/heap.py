@@ -1,22 +1,26 @@
-"""Give the C heap's free pages back to the OS (glibc), so the recorder's memory stays flat.
+"""The recorder's C heap (glibc): large blocks kept out of harm's way, free pages given back.
 
-Every chunk the recorder writes goes through buffers of up to `recorder.chunk_mb` (the
-chunk being built, its compressed copy, the record around it): megabytes allocated and
-freed every second. glibc serves them from its heaps once its dynamic mmap threshold has
-risen to their size (it does, after the first such buffer is freed), and freed heap
-memory stays resident while anything allocated later sits above it: the process's RSS
-then wanders by a few chunk sizes and creeps up (12 MB/h at 1 kHz; BENCHMARKS.md, "Soak").
+The recorder's memory crept up (12 MB/h at 1 kHz; BENCHMARKS.md, "Soak") because mcap
+built every chunk in fresh buffers of up to `recorder.chunk_mb`, megabytes allocated and
+freed every second: glibc served them from its heaps once its dynamic mmap threshold had
+risen to their size, and freed heap memory stays resident while anything allocated
+later sits above it. Those buffers are now kept and reused (recording.chunks); what
+still comes and goes is the messages (up to a few MB each at 200 kHz), which are best
+served from the heap, where a freed message's pages serve the next one, rather than
+each by a fresh mapping (zeroed pages faulted in, then unmapped: that cost 10-15 % of
+a core at 200 kHz).
 
-Two remedies, both used by the recorder process:
-
-- `pin_mmap_threshold()` (glibc's `mallopt(M_MMAP_THRESHOLD)`, once at the start) fixes
-  the threshold, which also stops its dynamic rise: every buffer above it is its own
-  mapping, unmapped when freed, so chunk buffers never enter (and fragment) the heap;
+- `pin_thresholds()` (glibc's `mallopt`, once at the start of the recorder process, when
+  its chunk buffers are reused): blocks up to 32 MB come from the heap, and free() gives
+  the heap's top back only above 64 MB (both fixed: glibc's dynamic threshold stops);
+- `pin_mmap_threshold()`: the other way round, for chunk buffers that are not reused
+  (a future mcap they do not fit): every block above 256 KB is its own mapping,
+  unmapped when freed, so such buffers never enter (and fragment) the heap;
 - `trim()` (glibc's `malloc_trim(0)`: every arena, free pages inside the heaps included)
-  returns what free pages the heaps still hold; the recorder calls it after each chunk
-  it writes, when the chunk's buffers are free (about 0.02 ms a call).
+  returns the free pages the heaps hold; the recorder calls it after a chunk at most
+  every `trim_seconds` (10 s) and after each file (about 0.02 ms a call).
 
-Elsewhere (musl, macOS, Windows) there are no such calls: both are then no-ops that say
+Elsewhere (musl, macOS, Windows) there are no such calls: they are then no-ops that say
 so by returning False, and nothing else changes.
 """
 
