@@ -79,6 +79,8 @@ class ReusedBuffer(RecordBuilder):
         return view
 
     def write(self, data: bytes | bytearray | memoryview) -> int:
+        if not isinstance(data, bytes | bytearray):  # any buffer, as bytes (len, format)
+            data = memoryview(data).cast("B")
         pos = self._pos
         if pos == 0:
             self._check_released()

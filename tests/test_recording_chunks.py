@@ -166,6 +166,9 @@ def test_a_view_still_held_gets_its_bytes_kept() -> None:
     buf.write(b"third")
     assert buf._buf is kept and buf.replaced == 1  # released: reused again
     assert bytes(buf.end()) == b"third"
+    words = np.arange(3, dtype="<u4")  # any buffer is written as its bytes
+    buf.write(memoryview(words))
+    assert bytes(buf.end()) == words.tobytes()
 
 
 class _FutureBuilder(RecordBuilder):
