@@ -123,14 +123,13 @@ class RecorderService:
         (so a loop stuck on a hung disk misses its watchdog), STOPPING=1 at the end.
         """
         notify = notify or (lambda state: None)
-        # This loop is the recorder process (recording.heap; glibc only). With its chunk
-        # buffers reused (recording.chunks), what churns is messages: kept in the heap,
-        # their pages are reused, and the recorder's periodic trim returns what is free.
-        # Without (a future mcap), chunk-sized blocks get their own mappings instead.
-        if self.recorder.buffers is not None and chunks.available():
-            heap.pin_thresholds()
-        else:
-            heap.pin_mmap_threshold()
+        # This loop is the recorder process (recording.heap; glibc only): blocks above
+        # 256 KB get their own mappings, unmapped when freed, so they never fragment the
+        # heap. With the chunk buffers reused (recording.chunks), what churns is messages;
+        # when they are that large (200 kHz) the recorder keeps them in the heap instead,
+        # where their pages are reused (Recorder.adaptive_heap).
+        heap.pin_mmap_threshold()
+        self.recorder.adaptive_heap = self.recorder.buffers is not None and chunks.available()
         notify("READY=1")
         if self.catchup is not None:
             self.catchup.start()  # subscribed already: the live stream waits in the queue

@@ -202,6 +202,13 @@ class Recorder:
         # Chunks are built, compressed and framed in buffers kept for the recorder's life
         # (recording.chunks): no chunk-sized allocation per chunk, across files too.
         self.buffers = chunks.ChunkBuffers() if reuse_buffers else None
+        # Set by the recorder process (RecorderService.run) when the buffers fit this mcap:
+        # then the first message above heap.MMAP_THRESHOLD (the 200 kHz class of rates:
+        # 1-2 MB blocks) moves large blocks into the heap (heap.pin_thresholds), where their
+        # pages are reused, instead of a fresh mapping per message. Below it (1 kHz: 10 KB
+        # messages) the process keeps the 256 KB threshold the 24 h soak was measured with.
+        self.adaptive_heap = False
+        self.large_in_heap = False
         self.reusing = False  # whether the open file's writer uses them (mcap permitting)
         self._opener = opener
         self._utc = utc_clock
@@ -237,6 +244,8 @@ class Recorder:
     ) -> bool:
         """Record one message; False when it was dropped (disk unavailable)."""
         self.counters.received += 1
+        if self.adaptive_heap and not self.large_in_heap and len(payload) > heap.MMAP_THRESHOLD:
+            self._keep_large_in_heap(topic, len(payload))
         now = self._mono()
         if self._failed and not self._try_resume(now):
             self.counters.dropped += 1
@@ -436,6 +445,13 @@ class Recorder:
 
     def _select(self) -> None:
         chunks.select(self.zstd_level, self.buffers if self.reusing else None)
+
+    def _keep_large_in_heap(self, topic: str, nbytes: int) -> None:
+        self.large_in_heap = True  # once: the thresholds are the process's
+        if heap.pin_thresholds():
+            log.info("recorder: %s messages of %d bytes: blocks up to %d MB now come from "
+                     "the heap (recording.heap)", topic, nbytes,
+                     heap.HEAP_MMAP_THRESHOLD >> 20)
 
     def _trim(self, force: bool = False) -> None:
         if not self.trim_heap:

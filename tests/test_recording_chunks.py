@@ -199,7 +199,7 @@ def test_an_mcap_that_differs_costs_the_reuse_not_the_recording(
 
 
 @pytest.mark.parametrize("reused", [True, False])
-def test_the_recorder_process_keeps_messages_in_the_heap_only_with_reused_buffers(
+def test_the_recorder_process_keeps_large_messages_in_the_heap_only_with_reused_buffers(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch, reused: bool) -> None:
     calls: list[str] = []
     def pinned(kind: str) -> Callable[[], bool]:
@@ -215,11 +215,21 @@ def test_the_recorder_process_keeps_messages_in_the_heap_only_with_reused_buffer
     stop = threading.Event()
     stop.set()
     sub = bus.Subscriber(f"tcp://127.0.0.1:{free_port()}")
+    rec = Recorder(tmp_path)
     try:
-        RecorderService(Recorder(tmp_path), sub).run(stop)
+        RecorderService(rec, sub).run(stop)
     finally:
         sub.close()
-    assert calls == (["heap"] if reused else ["mmap"])
+    assert calls == ["mmap"]  # the start: 1 kHz messages never leave this setting
+    assert rec.adaptive_heap is reused
+    for _ in range(3):  # 1 kHz blocks: the start's setting stays
+        rec.write("raw/forces", b"x" * 10_000)
+    assert calls == ["mmap"]
+    for _ in range(3):  # 200 kHz blocks, above the 256 KB threshold
+        rec.write("raw/forces", b"y" * (heap.MMAP_THRESHOLD + 1))
+    rec.close()
+    assert calls == (["mmap", "heap"] if reused else ["mmap"])  # once, only when reused
+    assert rec.counters.written == 6
 
 
 PAGES_REUSED = """
