@@ -23,10 +23,12 @@ writer keeps its own buffers, with one warning: it costs memory churn, never a r
 
 from __future__ import annotations
 
+import contextlib
 import io
 import logging
 import struct
 import threading
+from collections.abc import Iterator
 from typing import Any
 
 import lz4.frame  # type: ignore[import-untyped]
@@ -146,6 +148,20 @@ def select(level: int, buffers: ChunkBuffers | None) -> None:
     or into fresh bytes without buffers."""
     _context.level = int(level)
     _context.out = None if buffers is None else buffers.compressed
+
+
+@contextlib.contextmanager
+def selected(level: int, buffers: ChunkBuffers | None) -> Iterator[None]:
+    """`select` for the calls inside the block only, then back to what was selected
+    before: any other mcap Writer of this thread (a lab tool writing its own file in
+    the recorder's thread) compresses at mcap's own level into fresh bytes, never into
+    a recorder's buffers."""
+    saved = (_context.level, _context.out)
+    select(level, buffers)
+    try:
+        yield
+    finally:
+        _context.level, _context.out = saved
 
 
 class ZstdShim:

@@ -20,6 +20,7 @@ Layout of every file (one writer for the format, this module):
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import logging
@@ -261,14 +262,14 @@ class Recorder:
                 f.channels[topic] = channel_id
             # Counted before add_message: if it raises, the message is lost with the chunk.
             f.pending += 1
-            self._select()  # add_message may close a full chunk
-            f.writer.add_message(
-                channel_id=channel_id,
-                log_time=log_time,
-                data=payload,
-                publish_time=log_time if publish_time_ns is None else int(publish_time_ns),
-                sequence=int(sequence) & 0xFFFFFFFF,
-            )
+            with self._selected():  # add_message may close a full chunk
+                f.writer.add_message(
+                    channel_id=channel_id,
+                    log_time=log_time,
+                    data=payload,
+                    publish_time=log_time if publish_time_ns is None else int(publish_time_ns),
+                    sequence=int(sequence) & 0xFFFFFFFF,
+                )
             if f.stream.tell() != f.good_bytes:  # the writer closed a full chunk by itself
                 self._mark_written(f)
             self._maybe_flush_or_rotate(now)
@@ -305,8 +306,8 @@ class Recorder:
         if f is None:
             return
         try:
-            self._select()
-            f.writer.finish()
+            with self._selected():
+                f.writer.finish()
             f.stream.flush()
             if self.fsync:
                 os.fsync(f.stream.fileno())
@@ -425,8 +426,8 @@ class Recorder:
             self.close()
 
     def _flush(self, f: _OpenFile, now: int) -> None:
-        self._select()
-        flush_chunk(f.writer)
+        with self._selected():
+            flush_chunk(f.writer)
         f.stream.flush()
         if self.fsync:
             os.fsync(f.stream.fileno())
@@ -443,8 +444,8 @@ class Recorder:
         if wrote:
             self._trim()  # a chunk was written: a good moment
 
-    def _select(self) -> None:
-        chunks.select(self.zstd_level, self.buffers if self.reusing else None)
+    def _selected(self) -> contextlib.AbstractContextManager[None]:
+        return chunks.selected(self.zstd_level, self.buffers if self.reusing else None)
 
     def _keep_large_in_heap(self, topic: str, nbytes: int) -> None:
         self.large_in_heap = True  # once: the thresholds are the process's

@@ -8,6 +8,7 @@ reuse, never a recording.
 
 from __future__ import annotations
 
+import io
 import logging
 import platform
 import subprocess
@@ -260,3 +261,33 @@ def test_pinned_heap_thresholds_reuse_a_message_buffers_pages() -> None:
         faults[mode] = int(out.stdout)
     assert faults["mmap"] > 20 * 400, faults  # 512 pages, freshly mapped, each time
     assert faults["heap"] < 100, faults
+
+
+def _plain_mcap(level_hint: str) -> bytes:
+    """A file written by a plain mcap Writer (as the lab tools write theirs)."""
+    sink = io.BytesIO()
+    w = mcap_writer.Writer(sink, chunk_size=4096, compression=mcap_writer.CompressionType.ZSTD)
+    w.start(profile="", library=level_hint)
+    ch = w.register_channel("t", "", 0)
+    for i in range(50):
+        w.add_message(channel_id=ch, log_time=i, data=bytes([i]) * 300, publish_time=i,
+                      sequence=i)
+    w.finish()
+    return sink.getvalue()
+
+
+def test_a_plain_writer_after_a_recorder_in_the_same_thread_is_untouched(
+        tmp_path: Path) -> None:
+    """The Recorder's level and buffers hold only inside its own calls: a lab tool's Writer
+    later in the same thread (redecode in its local run) writes what it writes anywhere."""
+    alone = _plain_mcap("x")
+    rec = Recorder(tmp_path, chunk_size=2000, zstd_level=19)
+    for i in range(30):
+        rec.write("raw/forces", bytes([i]) * 500)
+    rec.close()
+    assert rec.reusing and rec.buffers is not None
+    after = _plain_mcap("x")
+    assert after == alone  # not level 19, not streamed into the recorder's buffer
+    got = [bytes(m.data) for _, _, m in make_reader(io.BytesIO(after),
+                                                     validate_crcs=True).iter_messages()]
+    assert got == [bytes([i]) * 300 for i in range(50)]
