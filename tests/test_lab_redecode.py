@@ -48,6 +48,16 @@ def _copies(src: Path, folder: Path, n: int) -> list[Path]:
     return out
 
 
+def _same_bytes(a: Path, b: Path) -> None:
+    """Byte for byte; a failure names the first differing offset (pytest's own diff of
+    two multi-megabyte strings runs for minutes)."""
+    x, y = a.read_bytes(), b.read_bytes()
+    if x != y:
+        at = next((i for i, (p, q) in enumerate(zip(x, y, strict=False)) if p != q),
+                  min(len(x), len(y)))
+        pytest.fail(f"{a} and {b} differ: {len(x)} and {len(y)} bytes, first at byte {at}")
+
+
 def _one(src: Path, out: Path, **opts: str) -> dict[str, Any]:
     options = rd.check_options(rd.Options(**opts))
     [res] = rd.run_local([src], out, options, jobs=1)
@@ -192,7 +202,7 @@ def test_rerun_skips_what_is_done_and_redoes_other_options(rec: Path, tmp_path: 
     shutil.copy(rec, other / src.name)
     [res] = rd.run_local([src], other, rd.Options())
     assert res["status"] == "error" and "not an output of sixaxis redecode" in res["error"]
-    assert (other / src.name).read_bytes() == rec.read_bytes()
+    _same_bytes(other / src.name, rec)
 
 
 class _Crash(BaseException):
@@ -327,8 +337,7 @@ def test_dask_local_cluster_gives_the_same_files(rec: Path, tmp_path: Path) -> N
         assert [r["status"] for r in again] == ["skipped", "skipped"]
     assert {r["status"] for r in local} == {"done"}
     for p in sources:  # byte for byte: nothing in a file depends on where or when it ran
-        assert (tmp_path / "dask" / p.name).read_bytes() == (tmp_path / "local" / p.name
-                                                              ).read_bytes()
+        _same_bytes(tmp_path / "dask" / p.name, tmp_path / "local" / p.name)
     with pytest.raises(rd.RedecodeError, match=r"^--dask tcp://127\.0\.0\.1:\d+: cannot "
                        "reach the scheduler"):
         rd.run_dask(sources, tmp_path / "none", opts, f"tcp://127.0.0.1:{free_port()}",
