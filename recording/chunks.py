@@ -142,7 +142,7 @@ class _Context(threading.local):
 _context = _Context()
 
 
-def select(level: int, buffers: ChunkBuffers | None) -> None:
+def _select(level: int, buffers: ChunkBuffers | None) -> None:
     """The zstd level and the buffers of the Writer this thread is about to call (a chunk
     may close in any call that adds to it): compression goes into `buffers.compressed`,
     or into fresh bytes without buffers."""
@@ -152,12 +152,12 @@ def select(level: int, buffers: ChunkBuffers | None) -> None:
 
 @contextlib.contextmanager
 def selected(level: int, buffers: ChunkBuffers | None) -> Iterator[None]:
-    """`select` for the calls inside the block only, then back to what was selected
+    """`_select` for the calls inside the block only, then back to what was selected
     before: any other mcap Writer of this thread (a lab tool writing its own file in
     the recorder's thread) compresses at mcap's own level into fresh bytes, never into
     a recorder's buffers."""
     saved = (_context.level, _context.out)
-    select(level, buffers)
+    _select(level, buffers)
     try:
         yield
     finally:
@@ -302,7 +302,7 @@ def _self_test() -> bool:
             w = _mcap_writer.Writer(sink, chunk_size=4096, compression=compression)
             if not _attach(w, buffers):
                 raise RuntimeError("the Writer's builders are not where expected")
-            select(DEFAULT_ZSTD_LEVEL, buffers)
+            _select(DEFAULT_ZSTD_LEVEL, buffers)
             w.start(profile="", library="recording.chunks self-test")
             ch = w.register_channel("t", "", 0)
             sent = [(i, bytes([i % 251]) * (100 + 37 * i)) for i in range(60)]
