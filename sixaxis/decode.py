@@ -35,6 +35,7 @@ Stream rules:
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -96,6 +97,8 @@ RESUBSCRIBE_WAIT_S = 2.0  # a restarted decoder waits this long for its first su
 IMU_BUFFER_S = 10.0  # IMU samples kept while no force block takes them
 OFFSET_MIN_CONFIDENCE = 0.9  # the online clock-offset estimate is applied from here on ...
 OFFSET_MIN_SECONDS = 3.0  # ... with at least this much IMU data in its window
+CHANNEL_BAD_FRACTION = 0.01  # health.channel_ok's min_fraction: implicated in 1 % of a period
+_CHANNEL_BITS = ((1 << health.N_CHANNELS) - 1) << health.FLAG_CHANNEL_SHIFT
 
 
 
@@ -205,6 +208,147 @@ def _calibration_mount(path: str) -> npt.NDArray[np.float64] | None:
     return None if mount is None else np.asarray(mount, dtype=float)
 
 
+def write_state(path: Path, state: dict[str, Any]) -> None:
+    """Write a checkpoint `state` to `path` atomically (temporary file, fsync, rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(state, f, allow_nan=False)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class CheckpointWriter:
+    """Writes the checkpoints of `run()` in a thread of its own, newest state first.
+
+    A write ends in an fsync, which waits for the disk: while the recorder writes a
+    200 kHz recording that took 37 ms at the median and up to 250 ms, every second, and
+    the decode loop waited with it (the blocks queued meanwhile were the decoded
+    topic's p99 latency: BENCHMARKS.md, latency section). `submit` only hands the state
+    over; a state not yet written when the next one comes is replaced (counted), since
+    only the newest matters. `close` writes what is pending and waits for it.
+    """
+
+    def __init__(self, path: Path,
+                 write: Callable[[Path, dict[str, Any]], None] = write_state) -> None:
+        self.path = path
+        self._write = write
+        self._cond = threading.Condition()
+        self._pending: dict[str, Any] | None = None
+        self._busy = False
+        self._closed = False
+        self.writes = 0
+        self.replaced = 0  # states superseded before they were written
+        self.errors = 0
+        self.write_max_us = 0  # longest write since the last counters()
+        self._thread = threading.Thread(target=self._run, name="decoder-checkpoint",
+                                        daemon=True)
+        self._thread.start()
+
+    def submit(self, state: dict[str, Any]) -> None:
+        with self._cond:
+            if self._pending is not None:
+                self.replaced += 1
+            self._pending = state
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                state, self._pending = self._pending, None
+                if state is None:
+                    return  # closed, nothing left
+                self._busy = True
+            t0 = time.monotonic_ns()
+            try:
+                self._write(self.path, state)
+            except (OSError, ValueError) as exc:  # a full disk must not stop decoding
+                self.errors += 1
+                log.error("cannot write the decoder checkpoint %s: %s", self.path, exc)
+            else:
+                self.writes += 1
+            finally:
+                us = (time.monotonic_ns() - t0) // 1000
+                with self._cond:
+                    self.write_max_us = max(self.write_max_us, us)
+                    self._busy = False
+                    self._cond.notify_all()
+
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until every submitted state is written; False on timeout."""
+        with self._cond:
+            return self._cond.wait_for(lambda: self._pending is None and not self._busy,
+                                       timeout)
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Write what is pending, then stop the thread."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+        self._thread.join(timeout)
+
+    def counters(self) -> dict[str, int]:
+        with self._cond:
+            c = {"checkpoint.writes": self.writes, "checkpoint.replaced": self.replaced,
+                 "checkpoint.errors": self.errors,
+                 "checkpoint.write_max_us": self.write_max_us}
+            self.write_max_us = 0
+        return c
+
+
+class GcPauses:
+    """The garbage collector's pauses in this process (gc.callbacks), for the status.
+
+    A collection stops the decode loop for its whole duration; `counters()` gives the
+    collections and the longest pause since it was last called."""
+
+    def __init__(self) -> None:
+        self.collections = 0
+        self.full = 0  # of the oldest generation (2)
+        self.pause_max_us = 0
+        self._t0 = 0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.monotonic_ns()
+            return
+        self.collections += 1
+        self.full += info.get("generation") == 2
+        self.pause_max_us = max(self.pause_max_us, (time.monotonic_ns() - self._t0) // 1000)
+
+    def install(self) -> None:
+        gc.callbacks.append(self)
+
+    def remove(self) -> None:
+        if self in gc.callbacks:
+            gc.callbacks.remove(self)
+
+    def counters(self) -> dict[str, int]:
+        c = {"gc.collections": self.collections, "gc.full_collections": self.full,
+             "gc.pause_max_us": self.pause_max_us}
+        self.pause_max_us = 0
+        return c
+
+
+def freeze_startup_objects() -> int:
+    """Move every object alive now (modules, compiled kernels, the configuration: 150,000
+    objects after the warm-up) out of the garbage collector's reach; returns how many.
+
+    A full collection traversed them all, 45-120 ms with the decode loop stopped, a few
+    times a minute at 200 kHz; frozen, a full collection sees only what was made since
+    (well under a millisecond). They are alive for the whole process anyway."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 class DecodeService:
     """Turns raw topics into decoded topics (see the module docstring)."""
 
@@ -257,7 +401,11 @@ class DecodeService:
         self.mask = np.ones(12, dtype=bool)
         self.tare: np.ndarray | None = None
         self._tare_blocks: list[ForceBlock] = []
-        self._period_flags: list[np.ndarray] = []
+        # Per-channel counts of the samples health implicates, over the status period
+        # (counted per block: one pass over the flags, instead of a (samples, 12) table of
+        # the whole period at the status, 15-35 ms at 200 kHz).
+        self._period_hits = np.zeros(health.N_CHANNELS, dtype=np.int64)
+        self._period_samples = 0
         self._suspect = np.zeros(12, dtype=bool)
         self._after_gap = False
         self._carry: _Resume | None = None  # state for the next stream (gap, checkpoint)
@@ -488,12 +636,19 @@ class DecodeService:
         if self.offset is not None and self._mono0 is not None and self.stats.imu_samples:
             t = (ref_mono - self._mono0 + (first - ref_idx + np.arange(n)) * 1e9 / self.rate)
             self.offset.add_body_rate(t / 1e9, res.body_rate)
-        self._period_flags.append(res.flags)
+        self._count_channel_flags(res.flags)
         self.stats.samples_out += n
         self.stats.blocks_out += 1
         out: list[Message] = [block]
         out.extend(self._views(block, n))
         return out
+
+    def _count_channel_flags(self, flags: npt.NDArray[np.uint32]) -> None:
+        """Add a block's flags to the period's per-channel counts (status: channel_ok)."""
+        self._period_samples += len(flags)
+        hit = flags[(flags & np.uint32(_CHANNEL_BITS)) != 0]  # usually none
+        if len(hit):
+            self._period_hits += health.channels_flagged(hit).sum(axis=0)
 
     def _flag_reset(self, flags: npt.NDArray[np.uint32], sigma: F64 | None,
                     first: int) -> None:
@@ -814,17 +969,7 @@ class DecodeService:
         state = self.checkpoint()
         if state is None:
             return False
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(state, f, allow_nan=False)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_state(path, state)
         return True
 
     def load_checkpoint(self, path: Path) -> bool:
@@ -917,10 +1062,13 @@ class DecodeService:
     def status(self, extra: dict[str, int] | None = None) -> list[Message]:
         """The periodic status message, after the channel-health verdict of the period."""
         out: list[Message] = self._take_events()
-        flags = (np.concatenate(self._period_flags) if self._period_flags
-                 else np.zeros(0, dtype=np.uint32))
-        self._period_flags = []
-        ok = np.array(health.channel_ok(flags), dtype=bool) | ~self.mask
+        # health.channel_ok's verdict over the period's samples: a channel implicated in
+        # 1 % of them or more is bad (the same division, so the same verdict).
+        n, hits = self._period_samples, self._period_hits
+        self._period_hits = np.zeros(health.N_CHANNELS, dtype=np.int64)
+        self._period_samples = 0
+        frac = hits / n if n else np.zeros(health.N_CHANNELS)
+        ok = (frac < CHANNEL_BAD_FRACTION) | ~self.mask
         bad_now = ~ok
         confirmed = bad_now & self._suspect
         self._suspect = bad_now
@@ -1014,6 +1162,13 @@ class DecodeService:
         took = self.warm_up()
         if took > 1.0:
             log.info("compiled the decoder's kernels in %.1f s (cached for the next start)", took)
+        # What start-up made stays (kernels, modules): out of the collector's way (see
+        # freeze_startup_objects); its pauses and the checkpoint writes are on the status.
+        frozen = freeze_startup_objects()
+        log.debug("%d start-up objects frozen for the garbage collector", frozen)
+        pauses = GcPauses()
+        pauses.install()
+        writer = CheckpointWriter(ckpt)
         sdnotify.notify("READY=1")
         if resuming:
             # A restart: the recorder and others reconnect to the new socket within ~0.1-1 s
@@ -1043,10 +1198,12 @@ class DecodeService:
 
         def save() -> None:
             self.subscribers = pub.subscriptions(TOPIC_DECODED)
-            try:
-                self.write_checkpoint(ckpt)
-            except OSError as exc:  # a full disk must not stop decoding
-                log.error("cannot write the decoder checkpoint %s: %s", ckpt, exc)
+            state = self.checkpoint()
+            if state is not None:
+                writer.submit(state)  # written by the writer's thread (fsync)
+
+        def counters() -> dict[str, int]:
+            return {**self._bus_counters(sub), **writer.counters(), **pauses.counters()}
 
         pending: list[bus.Received] = []
         if resuming and cfg.recorder.enabled and cfg.decoder.catch_up_s > 0:
@@ -1068,7 +1225,7 @@ class DecodeService:
                 now = time.monotonic()
                 if now >= next_status:
                     next_status = now + period
-                    publish(self.status(self._bus_counters(sub)))
+                    publish(self.status(counters()))
                     save()
                     sdnotify.notify("WATCHDOG=1")
                     sdnotify.notify(f"STATUS={self.stats.samples_out} samples decoded")
@@ -1078,8 +1235,10 @@ class DecodeService:
             while (item := sub.recv(timeout=0.3)) is not None:
                 take(item)
             publish(self.finish())
-            publish(self.status(self._bus_counters(sub)))
+            publish(self.status(counters()))
             save()
+            writer.close()  # the final state is on disk before the process ends
+            pauses.remove()
             time.sleep(0.2)  # let the last messages leave before the socket closes
             # Lossless: up to a full queue still waits for the recorder.
             pub.close(linger_ms=10_000 if pub.lossless else 1000)
