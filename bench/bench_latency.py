@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from wire.messages import ForceBlock
+from wire.messages import ForceBlock, Status
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_soak import _children, _free_ports, _sample
@@ -118,10 +118,16 @@ def analyse(rec_dir: Path, skip_s: float) -> dict[str, np.ndarray]:
     every: list[tuple[float, float, int]] = []  # (s of data, decoded publish ms, samples)
     raw_end = -1  # the last raw sample index, warm-up included
     rate = 0.0
+    statuses: list[tuple[int, dict[str, int]]] = []  # the decoder's: (utc_ns, counters)
+    measured_utc = None  # UTC of the first sample after the warm-up
     for path in sorted(rec_dir.glob("sixaxis-*.mcap")):
-        for raw in iter_raw(path, ["raw/forces", "decoded"], allow_truncated=True):
+        for raw in iter_raw(path, ["raw/forces", "decoded", "status"], allow_truncated=True):
             msg = codec.decode(raw.topic, raw.payload)
             h = msg.header
+            if isinstance(msg, Status):
+                if msg.component == "decoder" and msg.text == "running":
+                    statuses.append((h.utc_ns, msg.counters))
+                continue
             n = len(msg.volts) if raw.topic == "raw/forces" else len(msg.acc)  # type: ignore[union-attr]
             if n == 0 or h.rate_hz <= 0:
                 continue
@@ -135,6 +141,8 @@ def analyse(rec_dir: Path, skip_s: float) -> dict[str, np.ndarray]:
                               (h.publish_mono_ns - h.mono_ns - last_dt) / 1e6, n))
             if h.first_sample < skip_s * rate:
                 continue
+            if measured_utc is None or h.utc_ns < measured_utc:
+                measured_utc = h.utc_ns
             rec_ms = (raw.log_time_ns - (h.utc_ns + last_dt)) / 1e6
             if raw.topic == "raw/forces":
                 raw_pub[last] = (h.publish_mono_ns, h.mono_ns + last_dt)
@@ -166,6 +174,17 @@ def analyse(rec_dir: Path, skip_s: float) -> dict[str, np.ndarray]:
     out["_worst"] = np.array(sorted(every, key=lambda x: -x[1])[:4])
     out["_at_stop"] = np.array([(p - t) / 1e6 for _, p, t, _ in at_stop])
     out["_rate"] = np.array([rate])
+    # The decoder's own stalls over the measured window, from its status counters (where
+    # the decoder has them): longest checkpoint write (its own thread), longest GC
+    # pause, and the full collections made in the window.
+    window = [c for t, c in statuses if measured_utc is not None and t >= measured_utc]
+    for key in ("checkpoint.write_max_us", "gc.pause_max_us"):
+        vals = [c[key] for c in window if key in c]
+        if vals:
+            out[f"_{key}"] = np.array([max(vals)])
+    full = [c["gc.full_collections"] for c in window if "gc.full_collections" in c]
+    if full:
+        out["_gc.full_collections"] = np.array([full[-1] - full[0]])
     return out
 
 
@@ -326,6 +345,19 @@ def block_cpu(rate: float, block_ms: float | None, blocks: int, reps: int) -> No
           f"{med['fused'] / med['integrate']:.2f}", flush=True)
 
 
+def _stalls(stats: dict[str, np.ndarray]) -> str:
+    """The decoder's longest checkpoint write and GC pause in the window (status)."""
+    parts = []
+    if "_checkpoint.write_max_us" in stats:
+        parts.append(f"longest checkpoint write {stats['_checkpoint.write_max_us'][0] / 1e3:.1f}"
+                     " ms (its own thread)")
+    if "_gc.pause_max_us" in stats:
+        parts.append(f"longest GC pause {stats['_gc.pause_max_us'][0] / 1e3:.1f} ms")
+    if "_gc.full_collections" in stats:
+        parts.append(f"{stats['_gc.full_collections'][0]:.0f} full collections")
+    return ("; decoder: " + ", ".join(parts)) if parts else ""
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawTextHelpFormatter)
@@ -387,7 +419,8 @@ def main() -> int:
             notes.append(f"{rate / 1000:g} kHz: latest decoded blocks, warm-up and the final "
                          f"one included (at s of data since the acquisition started): {worst}; "
                          f"final block(s) published at the stop, left out: "
-                         + (", ".join(f"{x:.0f} ms" for x in stats["_at_stop"]) or "none"))
+                         + (", ".join(f"{x:.0f} ms" for x in stats["_at_stop"]) or "none")
+                         + _stalls(stats))
     for line in notes:
         print(line)
     return 0
