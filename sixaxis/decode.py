@@ -235,7 +235,7 @@ class CheckpointWriter:
     """
 
     def __init__(self, path: Path,
-                 write: Callable[[Path, dict[str, Any]], None] = write_state) -> None:
+                 write: Callable[[Path, dict[str, Any]], None] | None = None) -> None:
         self.path = path
         self._write = write
         self._cond = threading.Condition()
@@ -268,7 +268,7 @@ class CheckpointWriter:
                 self._busy = True
             t0 = time.monotonic_ns()
             try:
-                self._write(self.path, state)
+                (self._write or write_state)(self.path, state)  # None: write_state
             except (OSError, ValueError) as exc:  # a full disk must not stop decoding
                 self.errors += 1
                 log.error("cannot write the decoder checkpoint %s: %s", self.path, exc)

@@ -2,13 +2,29 @@
 
 from __future__ import annotations
 
+import gc
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 import pytest
+from ports import free_ports
 
 import decoder
 from config import daemon
 from daq.sim import SimForceSource
-from sixaxis.decode import FLAG_AFTER_GAP, DecodeService
+from decoder import health
+from sixaxis import decode as decode_module
+from sixaxis.decode import (
+    FLAG_AFTER_GAP,
+    CheckpointWriter,
+    DecodeService,
+    GcPauses,
+    freeze_startup_objects,
+)
+from wire import bus
 from wire.messages import DecodedBlock, ForceBlock, Status, ViewSample
 
 
@@ -188,3 +204,156 @@ def test_a_short_gap_is_bridged_from_the_last_state(method: str) -> None:
     bound = 0.5 * 517.0 * 0.006**2
     assert err[0] < (1.5 if method == "default" else 3.0) * bound, err[0]
     assert _angle(q_true[:1], np.array([[0.0, 0.0, 0.0, 1.0]]))[0] > 50 * bound
+
+
+def test_channel_verdict_per_block_is_health_channel_ok_over_the_period() -> None:
+    """The status counts implicated samples block by block: the verdict must be the one
+    health.channel_ok gives over all of the period's flags, at the 1 % edge too."""
+    svc = DecodeService(daemon.load(None))
+    rng = np.random.default_rng(1)
+    parts = []
+    for n, hits in ((3000, {2: 30, 5: 29, 7: 0}), (7000, {2: 70, 5: 70, 7: 200})):
+        flags = np.zeros(n, dtype=np.uint32)
+        for ch, k in hits.items():
+            flags[rng.choice(n, k, replace=False)] |= np.uint32(health.channel_flag(ch))
+        flags[::97] |= np.uint32(decoder.FLAG_RESIDUAL)  # not a channel bit
+        parts.append(flags)
+        svc._count_channel_flags(flags)
+    svc.auto_mask = False
+    status = [m for m in svc.status() if isinstance(m, Status)][-1]
+    expected = health.channel_ok(np.concatenate(parts))
+    assert status.channel_ok == expected
+    assert expected[2] is False and expected[5] is True and expected[7] is False
+    # the next period starts from zero
+    status = [m for m in svc.status() if isinstance(m, Status)][-1]
+    assert status.channel_ok == [True] * 12
+
+
+def test_checkpoint_writer_hands_over_and_keeps_only_the_newest() -> None:
+    entered, release = threading.Event(), threading.Event()
+    written: list[dict[str, Any]] = []
+
+    def slow(path: Path, state: dict[str, Any]) -> None:
+        entered.set()
+        assert release.wait(10.0)
+        written.append(state)
+
+    w = CheckpointWriter(Path("unused"), write=slow)
+    t0 = time.monotonic()
+    w.submit({"n": 1})
+    assert entered.wait(10.0)
+    w.submit({"n": 2})
+    w.submit({"n": 3})  # replaces 2, never written
+    assert time.monotonic() - t0 < 1.0  # submit does not wait for the write
+    release.set()
+    assert w.flush(10.0)
+    w.close()
+    assert written == [{"n": 1}, {"n": 3}]
+    c = w.counters()
+    assert c["checkpoint.writes"] == 2 and c["checkpoint.replaced"] == 1
+    assert c["checkpoint.errors"] == 0
+
+
+def test_checkpoint_writer_counts_a_failed_write_and_goes_on(tmp_path: Path) -> None:
+    calls = []
+
+    def failing(path: Path, state: dict[str, Any]) -> None:
+        calls.append(state)
+        if len(calls) == 1:
+            raise OSError(28, "No space left on device")
+        decode_module.write_state(path, state)
+
+    w = CheckpointWriter(tmp_path / "decoder.json", write=failing)
+    w.submit({"n": 1})
+    assert w.flush(10.0)
+    w.submit({"n": 2})
+    w.close()
+    assert w.counters()["checkpoint.errors"] == 1
+    assert (tmp_path / "decoder.json").read_text() == '{"n": 2}'
+
+
+def test_gc_pauses_and_frozen_start_up_objects() -> None:
+    pauses = GcPauses()
+    pauses.install()
+    try:
+        gc.collect()
+    finally:
+        pauses.remove()
+    c = pauses.counters()
+    assert c["gc.collections"] >= 1 and c["gc.full_collections"] >= 1
+    assert c["gc.pause_max_us"] >= 0 and pauses.counters()["gc.pause_max_us"] == 0
+    try:
+        assert freeze_startup_objects() > 1000  # at least the modules' objects
+        frozen = gc.get_freeze_count()
+        t0 = time.perf_counter()
+        gc.collect()
+        assert gc.get_freeze_count() == frozen  # a full collection leaves them be
+        assert time.perf_counter() - t0 < 1.0
+    finally:
+        gc.unfreeze()
+
+
+def test_run_goes_on_decoding_while_a_checkpoint_write_waits_for_the_disk(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """run() writes the checkpoint in its own thread: an fsync that takes long (a disk
+    busy with the recording) must not hold the decoded topic back."""
+    entered, release = threading.Event(), threading.Event()
+    states: list[dict[str, Any]] = []
+
+    def stuck(path: Path, state: dict[str, Any]) -> None:
+        entered.set()
+        release.wait(20.0)
+        states.append(state)
+
+    monkeypatch.setattr(decode_module, "write_state", stuck)
+    p_in, p_out = free_ports(2)
+    cfg = daemon.load(None)
+    cfg.acquire.endpoint = f"tcp://127.0.0.1:{p_in}"
+    cfg.decoder.endpoint = f"tcp://127.0.0.1:{p_out}"
+    cfg.acquire.imu = ""
+    cfg.bus.backlog_s = 0.0
+    cfg.service.state_dir = str(tmp_path / "state")
+    cfg.service.status_period_s = 0.2
+    svc = DecodeService(cfg)
+    blocks, _ = _blocks(URL, 60)  # 3 s at 1 kHz
+    stop = threading.Event()
+    src = bus.Publisher(cfg.acquire.endpoint, backlog_s=0)
+    out = bus.Subscriber([cfg.decoder.endpoint], topics=["decoded", "status"])
+    th = threading.Thread(target=svc.run, args=(stop,), daemon=True)
+    th.start()
+    try:
+        assert src.wait_for_subscribers(1, timeout=60.0)
+        got: list[DecodedBlock] = []
+        during: list[DecodedBlock] = []
+        statuses: list[Status] = []
+        for i, b in enumerate(blocks):
+            src.publish(b)
+            deadline = time.monotonic() + 0.05
+            while (left := deadline - time.monotonic()) > 0:
+                item = out.recv(timeout=left)
+                if item is None:
+                    continue
+                if isinstance(item.message, DecodedBlock):
+                    got.append(item.message)
+                    if entered.is_set() and not release.is_set():
+                        during.append(item.message)
+                elif isinstance(item.message, Status):
+                    statuses.append(item.message)
+            if i == 45:
+                release.set()
+        assert entered.is_set(), "no checkpoint was written"
+        # while the first write hung (block 45 on), decoding went on
+        assert len(during) >= 10, (len(during), len(got))
+    finally:
+        release.set()
+        stop.set()
+        th.join(30.0)
+        src.close()
+        out.close()
+    assert not th.is_alive()
+    # the final state is written before run() returns: the last sample decoded
+    assert states and states[-1]["last_sample"] == 2999
+    running = [s for s in statuses if s.text == "running"]
+    assert running and "checkpoint.write_max_us" in running[-1].counters
+    assert "gc.pause_max_us" in running[-1].counters
+    gc.unfreeze()  # run() froze this test process's objects
