@@ -26,6 +26,9 @@ of the daemon (supervisor, acquire, decode, record) over the measured window, fr
 summed (100 % = one core).
 
     .venv/bin/python bench/bench_latency.py --rates 1000 20000 200000 --seconds 60
+
+`--trace DIR`: the decode process also times its steps (bench/decode_trace); then
+`bench/decode_trace_report.py DIR/200000/decode-PID.json` says where its time went.
 """
 
 from __future__ import annotations
@@ -207,7 +210,7 @@ def _wait_for_children(proc: subprocess.Popen[str], names: set[str],
 
 def run_one(rate: float, seconds: float, warmup: float, block_ms: float | None, loop_s: float,
             compression: str, tmp: Path, cache: Path, attitude: str | None,
-            chunk_mb: float | None
+            chunk_mb: float | None, trace: Path | None = None
             ) -> tuple[dict[str, np.ndarray], dict[str, float], int]:
     ms = _block_ms(rate, block_ms)
     src_dir = cache / f"src-{rate:g}Hz-{loop_s:g}s-{ms:g}ms"
@@ -227,10 +230,17 @@ def run_one(rate: float, seconds: float, warmup: float, block_ms: float | None, 
         f'compression = "{compression}"\n'
         + (f"chunk_mb = {chunk_mb:g}\n" if chunk_mb else "")
         + f'[service]\nstate_dir = "{tmp / "state"}"\n')
+    env = dict(os.environ)
+    if trace is not None:  # the decode process times its steps (bench/decode_trace)
+        trace.mkdir(parents=True, exist_ok=True)
+        env["SIXAXIS_DECODE_TRACE"] = str(trace.resolve())
+        env["PYTHONPATH"] = os.pathsep.join(
+            [str(Path(__file__).resolve().parent / "decode_trace"),
+             *filter(None, [env.get("PYTHONPATH")])])
     proc = subprocess.Popen([sys.executable, "-m", "sixaxis.cli", "run", "--config", str(cfg),
                              "--quiet"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            cwd=tmp)
+                            cwd=tmp, env=env)
     cpu: dict[str, float] = {}
     skip_s = 0.0
     try:
@@ -376,6 +386,9 @@ def main() -> int:
                     help="decoder.attitude (default: the daemon's, fused)")
     ap.add_argument("--cache", type=Path, default=None,
                     help="keep the replayed recordings here between runs")
+    ap.add_argument("--trace", type=Path, default=None,
+                    help="time the decode process's steps (bench/decode_trace): writes "
+                    "DIR/RATE/decode-PID.json; read it with bench/decode_trace_report.py")
     ap.add_argument("--block-cpu", action="store_true",
                     help="instead: CPU per block of the decode service, in this process "
                     "(fused and integrate, the kernels apart), --blocks blocks --reps times")
@@ -405,7 +418,8 @@ def main() -> int:
             tmp.mkdir()
             stats, cpu, _ = run_one(rate, args.seconds, args.warmup, args.block_ms,
                                      args.loop_s, args.compression, tmp, cache,
-                                     args.attitude, args.chunk_mb)
+                                     args.attitude, args.chunk_mb,
+                                     args.trace / f"{rate:g}" if args.trace else None)
             total = sum(cpu.values())
             parts = "+".join(f"{cpu.get(k, 0):.0f}" for k in ("run", "acquire", "decode",
                                                                  "record"))
