@@ -409,8 +409,8 @@ def build(path: str | Path, preset: str | None = None,
     order_f = np.argsort(f_idx, kind="stable")
     all_forces = newtons[order_f]
     # compile or load the numba kernels first: that is start-up, not decoding time
-    decoder.decode(svc.model, all_forces[: min(len(all_forces), 400)], rate,
-                   **{**kw, "imu": None})
+    warm_kw: dict[str, Any] = {**kw, "imu": None}
+    decoder.decode(svc.model, all_forces[: min(len(all_forces), 400)], rate, **warm_kw)
     # a loaded machine is noisy: the median of up to DECODE_RUNS runs within ~1 s
     times: list[float] = []
     while len(times) < DECODE_RUNS and (not times or sum(times) < DECODE_BUDGET_S):
