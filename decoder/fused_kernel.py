@@ -225,132 +225,181 @@ def _sigmas(p, gu, s, q_rate):  # type: ignore[no-untyped-def]  # pragma: no cov
     s[S_SIG + 1] = min(math.sqrt(max(yaw, free, 0.0) + ref), YAW_SIGMA_MAX)
 
 
+# The covariance work below (F P F^T and the scalar updates, of P and of the start-up's D)
+# is done in row operations over the runs of consecutive active states (contiguous
+# memory, which the compiler vectorises) on work buffers allocated once per block
+# (`_Work` in fused_block). Every element is the same products summed in the same order
+# as the plain loops they replace, so the filter's output is unchanged bit for bit
+# (tests/test_attitude_startup.py holds digests of the outputs before).
+W_PH, W_K, W_KD, W_DH, W_DX = 0, 1, 2, 3, 4  # rows of the float work vector `fw`
+N_FW = 5
+NZ_MAX = 8  # most non-zeros in a row of F (the position rows: 3 + 3 + 2)
+
+
 @_jit
-def _times_h(m, h_idx, h_val, nh, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
-    """(m h over the active states, h^T m h) for a sparse row h (h_val on h_idx[:nh])."""
-    mh = np.zeros(m.shape[0])
+def _runs(act, na, seg):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """seg[0, r], seg[1, r] = the runs [lo, hi) of consecutive states in act[:na] (sorted);
+    returns their count."""
+    ns = 0
+    a_ = 0
+    while a_ < na:
+        lo = act[a_]
+        hi = lo + 1
+        a_ += 1
+        while a_ < na and act[a_] == hi:
+            hi += 1
+            a_ += 1
+        seg[0, ns] = lo
+        seg[1, ns] = hi
+        ns += 1
+    return ns
+
+
+@_jit
+def _mirror(m, act, na, seg, ns, from_lower):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """The other triangle of m over the active states, copied from the lower (from_lower)
+    or the upper one."""
+    for a_ in range(na):
+        i = act[a_]
+        mi = m[i]
+        for r_ in range(ns):
+            for j in range(max(seg[0, r_], i + 1), seg[1, r_]):
+                if from_lower:
+                    mi[j] = m[j, i]
+                else:
+                    m[j, i] = mi[j]
+
+
+@_jit
+def _sandwich(m, nz_col, nz_val, nz_n, act, na, seg, ns, g, gt):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """m = F m F^T in place over the active states, F given by its sparse rows (about 150
+    non-zeros of 2025). G = F m row by row (rows of m combined), its transpose, then the
+    lower triangle of F G^T the same way (element (j, i): the sum over row j of F of
+    G[i, .], the order the upper triangle's (i, j) had in the two-pass form), mirrored.
+    g, gt: (N_ERR, N_ERR) work buffers."""
+    for a_ in range(na):
+        i = act[a_]
+        gi = g[i]
+        for r_ in range(ns):
+            for j in range(seg[0, r_], seg[1, r_]):
+                gi[j] = 0.0
+        for t in range(nz_n[i]):
+            fik = nz_val[i, t]
+            mk = m[nz_col[i, t]]
+            for r_ in range(ns):
+                for j in range(seg[0, r_], seg[1, r_]):
+                    gi[j] += fik * mk[j]
+    for a_ in range(na):
+        i = act[a_]
+        gi = g[i]
+        for r_ in range(ns):
+            for j in range(seg[0, r_], seg[1, r_]):
+                gt[j, i] = gi[j]
+    for b_ in range(na):
+        j = act[b_]
+        mj = m[j]
+        for r_ in range(ns):
+            for i in range(seg[0, r_], min(seg[1, r_], j + 1)):
+                mj[i] = 0.0
+        for t in range(nz_n[j]):
+            fjk = nz_val[j, t]
+            gk = gt[nz_col[j, t]]
+            for r_ in range(ns):
+                for i in range(seg[0, r_], min(seg[1, r_], j + 1)):
+                    mj[i] += gk[i] * fjk
+    _mirror(m, act, na, seg, ns, True)
+
+
+@_jit_inline
+def _el(m, i, j, full):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """m[i, j]; once only the upper triangle is kept (not full), the upper element."""
+    if full or i <= j:
+        return m[i, j]
+    return m[j, i]
+
+
+@_jit
+def _times_h(m, h_idx, h_val, nh, act, na, full, mh):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """mh = m h over the active states (mh (N_ERR,) zero elsewhere); returns h^T m h. h:
+    the sparse row h_val on h_idx[:nh]; full: as _el."""
+    mh[:] = 0.0
     for a_ in range(na):
         i = act[a_]
         acc = 0.0
         for t in range(nh):
-            acc += m[i, h_idx[t]] * h_val[t]
+            acc += _el(m, i, h_idx[t], full) * h_val[t]
         mh[i] = acc
     hmh = 0.0
     for t in range(nh):
         hmh += h_val[t] * mh[h_idx[t]]
-    return mh, hmh
+    return hmh
 
 
 @_jit
-def _sandwich(m, nz_col, nz_val, nz_n, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
-    """m = F m F^T in place over the active states, F given by its sparse rows (about 150
-    non-zeros of 2025: ~2 n nnz operations); symmetric: the upper triangle, mirrored."""
-    n = m.shape[0]
-    fm = np.zeros((n, n))
+def _excess_update(d, k, h_idx, h_val, nh, dr, act, na, seg, ns, dh):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """D = P_reported - P through a scalar update with the filter's gain k, whose true
+    noise exceeds the one the gain assumed by dr: (I - k h^T) D (I - k h^T)^T + dr k k^T
+    (both covariances take the same Joseph update; P's own noise cancels). dh: work."""
+    c = _times_h(d, h_idx, h_val, nh, act, na, True, dh) + dr
     for a_ in range(na):
         i = act[a_]
-        for t in range(nz_n[i]):
-            k, fik = nz_col[i, t], nz_val[i, t]
-            for b_ in range(na):
-                j = act[b_]
-                fm[i, j] += fik * m[k, j]
-    for a_ in range(na):
-        i = act[a_]
-        for b_ in range(a_, na):
-            j = act[b_]
-            acc_ = 0.0
-            for t in range(nz_n[j]):
-                acc_ += fm[i, nz_col[j, t]] * nz_val[j, t]
-            m[i, j] = acc_
-            m[j, i] = acc_
+        nki, dhi, cki = -k[i], dh[i], c * k[i]
+        di = d[i]
+        for r_ in range(ns):
+            for j in range(seg[0, r_], seg[1, r_]):
+                di[j] += nki * dh[j] - dhi * k[j] + cki * k[j]
 
 
 @_jit
-def _scalar_update(p, dx, h_idx, h_val, nh, innov, r, k_mask, no_yaw, gu, bv, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
+def _scalar_update(p, dx, h_idx, h_val, nh, innov, r, no_yaw, gu, bv, act, na, seg, ns,  # type: ignore[no-untyped-def]
+                   full, d, dr, fw):  # pragma: no cover
     """One scalar measurement z = sum h_val[i] x[h_idx[i]] + noise(r), innovation
-    `innov` (against the current dx). The gain is multiplied by k_mask (N_ERR,); with
-    no_yaw its components along the vertical (gu for the attitude, the body-frame
-    vertical bv for rate and biases) are removed: the velocity and position conditions
-    see yaw only through the horizontal accelerations, to first order, and a large yaw
-    error there is not linear at all, so they must leave yaw (and its sigma) to the
-    gyro and magnetometer. Joseph form keeps P consistent for any gain.
-    Only the states act[:na] are touched (the others have no covariance with anything:
-    the gyro bias before any gyro sample, the unused motion state of order 3).
+    `innov` (against the current dx). With no_yaw the gain's components along the
+    vertical (gu for the attitude, the body-frame vertical bv for rate and biases) are
+    removed: the velocity and position conditions see yaw only through the horizontal
+    accelerations, to first order, and a large yaw error there is not linear at all, so
+    they must leave yaw (and its sigma) to the gyro and magnetometer. Joseph form keeps P
+    consistent for any gain. Only the states act[:na] are touched (the others have no
+    covariance with anything: the gyro bias before any gyro sample, the unused motion
+    state of order 3), and of P only the upper triangle: the caller mirrors it (`full`:
+    whether the lower one is still valid, as _el). With d of size > 1, the reported
+    covariance's excess takes the same gain with the misfit dr (_excess_update).
     Returns False (no change) when the innovation variance is not positive."""
     n = p.shape[0]
-    ph, hph = _times_h(p, h_idx, h_val, nh, act, na)
-    sv = hph + r
+    ph, k = fw[W_PH], fw[W_K]
+    sv = _times_h(p, h_idx, h_val, nh, act, na, full, ph) + r
     if not (sv > 0.0):
         return False
     hdx = 0.0
     for t in range(nh):
         hdx += h_val[t] * dx[h_idx[t]]
     nu = innov - hdx
-    k = np.zeros(n)
+    k[:] = 0.0
     for a_ in range(na):
         i = act[a_]
-        k[i] = ph[i] / sv * k_mask[i]
+        k[i] = ph[i] / sv
     if no_yaw:  # remove the vertical parts: these conditions must not move yaw
         for blk, axis in ((TH, gu), (OM, bv), (BA, bv), (BG, bv)):
-            d = k[blk] * axis[0] + k[blk + 1] * axis[1] + k[blk + 2] * axis[2]
+            dd = k[blk] * axis[0] + k[blk + 1] * axis[1] + k[blk + 2] * axis[2]
             for i in range(3):
-                k[blk + i] -= d * axis[i]
+                k[blk + i] -= dd * axis[i]
     for i in range(n):
         dx[i] += k[i] * nu
-    if no_yaw:  # Joseph: P - k ph^T - ph k^T + (hPh + r) k k^T (any gain)
-        for a_ in range(na):
-            i = act[a_]
-            ki, phi = k[i], ph[i]
-            for b_ in range(a_, na):
-                j = act[b_]
-                v = p[i, j] - ki * ph[j] - phi * k[j] + sv * ki * k[j]
-                p[i, j] = v
-                p[j, i] = v
-    else:  # the optimal gain (k_mask all ones): P - k ph^T, symmetric
-        for a_ in range(na):
-            i = act[a_]
-            ki = k[i]
-            for b_ in range(a_, na):
-                j = act[b_]
-                v = p[i, j] - ki * ph[j]
-                p[i, j] = v
-                p[j, i] = v
+    if d.shape[0] > 1:
+        _excess_update(d, k, h_idx, h_val, nh, dr, act, na, seg, ns, fw[W_DH])
+    for a_ in range(na):
+        i = act[a_]
+        ki, phi, svk = k[i], ph[i], sv * k[i]
+        pi = p[i]
+        for r_ in range(ns):
+            lo = max(seg[0, r_], i)
+            if no_yaw:  # Joseph: P - k ph^T - ph k^T + (hPh + r) k k^T (any gain)
+                for j in range(lo, seg[1, r_]):
+                    pi[j] = pi[j] - ki * ph[j] - phi * k[j] + svk * k[j]
+            else:  # the optimal gain: P - k ph^T, symmetric
+                for j in range(lo, seg[1, r_]):
+                    pi[j] = pi[j] - ki * ph[j]
     return True
-
-
-@_jit
-def _gain(p, h_idx, h_val, nh, r, mode, gu, bv, act, na, k):  # type: ignore[no-untyped-def]  # pragma: no cover
-    """k (N_ERR,): the gain the filter's scalar update takes from P (as _scalar_update and
-    _yaw_update; mode 0: optimal, 1: vertical parts removed (no_yaw), 2: attitude, rate and
-    biases only, projected on the vertical (the magnetometer)); zeros if not applied."""
-    ph, hph = _times_h(p, h_idx, h_val, nh, act, na)
-    sv = hph + r
-    k[:] = 0.0
-    if not (sv > 0.0):
-        return
-    for a_ in range(na):
-        i = act[a_]
-        if mode < 2 or i < BG + 3:  # TH, OM, BA, BG come first
-            k[i] = ph[i] / sv
-    if mode > 0:
-        for blk, axis in ((TH, gu), (OM, bv), (BA, bv), (BG, bv)):
-            d = k[blk] * axis[0] + k[blk + 1] * axis[1] + k[blk + 2] * axis[2]
-            for i in range(3):
-                k[blk + i] = k[blk + i] - d * axis[i] if mode == 1 else d * axis[i]
-
-
-@_jit
-def _excess_update(d, k, h_idx, h_val, nh, dr, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
-    """D = P_reported - P through a scalar update with the filter's gain k, whose true
-    noise exceeds the one the gain assumed by dr: (I - k h^T) D (I - k h^T)^T + dr k k^T
-    (both covariances take the same Joseph update; P's own noise cancels)."""
-    dh, hdh = _times_h(d, h_idx, h_val, nh, act, na)
-    c = hdh + dr
-    for a_ in range(na):
-        i = act[a_]
-        for b_ in range(na):
-            j = act[b_]
-            d[i, j] += -k[i] * dh[j] - dh[i] * k[j] + c * k[i] * k[j]
 
 
 @_jit
@@ -463,26 +512,80 @@ def _put_block(m, idx4, blk, add):  # type: ignore[no-untyped-def]  # pragma: no
 
 
 @_jit
-def _gated_update(p, dx, idx, val, nh, innov, r, mean_i, gate2, ones, no_yaw, gu, bv, act, na,  # type: ignore[no-untyped-def]
-                  d, dr, kbuf):  # pragma: no cover
+def _gated_update(p, dx, idx, val, nh, innov, r, mean_i, gate2, no_yaw, gu, bv, act, na,  # type: ignore[no-untyped-def]
+                  seg, ns, full, d, dr, fw):  # pragma: no cover
     """A velocity or position condition (h = ones on idx[:nh]): an innovation beyond the
     gate is a manoeuvre, which the mean state mean_i takes (its variance grows by the
     innovation squared), not the tilt; then the scalar update (and, with d of size > 1,
-    the reported covariance's excess with the misfit dr)."""
+    the reported covariance's excess with the misfit dr). Returns as _scalar_update."""
     nu = innov
     sv = 0.0
     for a_ in range(nh):
         nu -= dx[idx[a_]]
         for b_ in range(nh):
-            sv += p[idx[a_], idx[b_]]
+            sv += _el(p, idx[a_], idx[b_], full)
     if nu * nu > gate2 * (sv + r):
         p[mean_i, mean_i] += nu * nu
-    if d.shape[0] > 1:
-        _gain(p, idx, val, nh, r, 1 if no_yaw else 0, gu, bv, act, na, kbuf)
-        if dr < 0.0:  # -dr: a fraction of the innovation variance the gain assumed
-            dr = -dr * (sv + r)
-        _excess_update(d, kbuf, idx, val, nh, dr, act, na)
-    _scalar_update(p, dx, idx, val, nh, innov, r, ones, no_yaw, gu, bv, act, na)
+    if dr < 0.0:  # -dr: a fraction of the innovation variance the gain assumed
+        dr = -dr * (sv + r)
+    return _scalar_update(p, dx, idx, val, nh, innov, r, no_yaw, gu, bv, act, na, seg, ns,
+                          full, d, dr, fw)
+
+
+@_jit_inline
+def _nz_add(nz_col, nz_val, nz_n, i, k, v):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """F[i, k] = v into F's sparse row i (columns in ascending order; zeros are left out)."""
+    if v != 0.0:
+        nz_col[i, nz_n[i]] = k
+        nz_val[i, nz_n[i]] = v
+        nz_n[i] += 1
+
+
+@_jit
+def _f_rows(acc, T, osc, act, na, nz_col, nz_val, nz_n):  # type: ignore[no-untyped-def]  # pragma: no cover
+    """The sparse rows of the transition F over the active states (about 150 non-zeros of
+    2025), each in ascending column order: identity but for the attitude (<- rate, alpha
+    bias), rate (<- alpha bias), velocity and position error (<- attitude, rate) and the
+    mean path (<- mean velocity) rows, and the motion blocks osc[band, axis] on (w, z, y, u)
+    (_band_idx)."""
+    for a_ in range(na):
+        i = act[a_]
+        nz_n[i] = 0
+        if i < OM:  # attitude <- rate, alpha bias
+            e = i - TH
+            _nz_add(nz_col, nz_val, nz_n, i, i, 1.0)
+            for j in range(3):
+                _nz_add(nz_col, nz_val, nz_n, i, OM + j, acc[A_INT + 3 * e + j])
+            for j in range(3):
+                _nz_add(nz_col, nz_val, nz_n, i, BA + j, -0.5 * T * acc[A_INT + 3 * e + j])
+        elif i < BA:  # rate <- alpha bias
+            _nz_add(nz_col, nz_val, nz_n, i, i, 1.0)
+            _nz_add(nz_col, nz_val, nz_n, i, BA + i - OM, -T)
+        elif DV <= i < DV + 3 or DP <= i < DP + 3:  # velocity / position <- attitude, rate
+            e = i - DV if i < DV + 3 else i - DP
+            a0, a1 = (A_S0, A_S1) if i < DV + 3 else (A_P0, A_P1)
+            for j in range(3):
+                _nz_add(nz_col, nz_val, nz_n, i, TH + j, acc[a0 + 3 * e + j])
+            for j in range(3):
+                _nz_add(nz_col, nz_val, nz_n, i, OM + j, acc[a1 + 3 * e + j])
+            if i >= DP:  # position <- velocity error
+                _nz_add(nz_col, nz_val, nz_n, i, DV + e, T)
+            _nz_add(nz_col, nz_val, nz_n, i, i, 1.0)
+        elif PC <= i < PC + 3:  # mean path <- mean velocity
+            _nz_add(nz_col, nz_val, nz_n, i, VC + i - PC, T)
+            _nz_add(nz_col, nz_val, nz_n, i, i, 1.0)
+        elif VU <= i < VY + 3 or VZ <= i < VW + 3:  # band 1: columns u, y, z, w ascending
+            e = (i - VU) % 3
+            rr = 3 if i < VY else (2 if i < VY + 3 else (1 if i < VW else 0))
+            for cc, k in ((3, VU + e), (2, VY + e), (1, VZ + e), (0, VW + e)):
+                _nz_add(nz_col, nz_val, nz_n, i, k, osc[0, e, rr, cc])
+        elif i >= VZ2:  # band 2: columns z, y, u ascending (no w)
+            e = (i - VZ2) % 3
+            rr = 1 if i < VY2 else (2 if i < VU2 else 3)
+            for cc, k in ((1, VZ2 + e), (2, VY2 + e), (3, VU2 + e)):
+                _nz_add(nz_col, nz_val, nz_n, i, k, osc[1, e, rr, cc])
+        else:  # alpha and gyro bias, mean velocity: identity
+            _nz_add(nz_col, nz_val, nz_n, i, i, 1.0)
 
 
 @_jit_inline
@@ -495,9 +598,11 @@ def _band_idx(b, i, out):  # type: ignore[no-untyped-def]  # pragma: no cover - 
 
 
 @_jit
-def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[no-untyped-def]  # pragma: no cover
+def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_val, nz_n,  # type: ignore[no-untyped-def]
+            iw, fw):  # pragma: no cover
     """Covariance propagation over the accumulated samples, measurement updates,
-    injection of the correction into chain (4,), omega (3,) and the nominal states."""
+    injection of the correction into chain (4,), omega (3,) and the nominal states.
+    g, gt, nz_col, nz_val, nz_n, iw, fw: work buffers (_Work in fused_block)."""
     n_s = acc[A_N]
     if n_s <= 0:
         return
@@ -576,23 +681,11 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
                     k_su2 = S_SU2 if b == 0 else S_SU22
                     n_eff = max(cfg[C_ADAPT_TIME] / (math.pi * min(s[k_tau + i], tau_a)), 0.5)
                     s[k_su2 + i] *= 1.0 + cfg[C_VAR_MARGIN] * math.sqrt(2.0 / n_eff)
-    # -- transition
+    # -- transition (F: _f_rows)
     n = N_ERR
-    f = np.eye(n)
     rbar = np.empty(9)
-    for i in range(3):
-        for j in range(3):
-            a_ij = acc[A_INT + 3 * i + j]
-            f[TH + i, OM + j] = a_ij
-            f[TH + i, BA + j] = -0.5 * T * a_ij
-            f[DV + i, TH + j] = acc[A_S0 + 3 * i + j]
-            f[DV + i, OM + j] = acc[A_S1 + 3 * i + j]
-            f[DP + i, TH + j] = acc[A_P0 + 3 * i + j]
-            f[DP + i, OM + j] = acc[A_P1 + 3 * i + j]
-            rbar[3 * i + j] = acc[A_RSUM + 3 * i + j] / n_s
-        f[OM + i, BA + i] = -T
-        f[DP + i, DV + i] = T
-        f[PC + i, VC + i] = T
+    for i in range(9):
+        rbar[i] = acc[A_RSUM + i] / n_s
     # motion model per axis (z, y = z', u = z''): u' = -a0 z - a1 y - a2 u + white, poles
     # -w0 and -w0 (zeta +- i sqrt(1 - zeta^2)), w0 = 1 / tau; stationary covariance S
     # with var(u) = sigma_u^2 in closed form; Q = S - F S F^T (exact for a stationary
@@ -645,16 +738,11 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
             s[k_key + 3 + i] = s[k_su2 + i]
             s[k_key + 6] = T
     idx4 = np.empty(4, dtype=np.int64)
-    for b in range(nb):
-        for i in range(3):
-            _band_idx(b, i, idx4)
-            _put_block(f, idx4, osc[b, i], False)
-    # P = F P F^T (F is identity but for a few blocks: rows with off-diagonal terms are
-    # TH, OM, DV, VU; a plain product is simplest and cheap at 21 states)
+    # P = F P F^T (F is identity but for a few blocks: _f_rows)
     # Active states: the gyro bias has no covariance with anything before the first gyro
     # sample, nor has the unused motion state of order 3: skipping them is exact and
     # saves a third of the work.
-    act = np.empty(n, dtype=np.int64)
+    act = iw[0]
     na = 0
     gyro_on = s[S_GYRO] > 0.0 or acc[A_GN] > 0
     for i in range(n):
@@ -663,18 +751,10 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
             continue
         act[na] = i
         na += 1
-    # sparse rows of F (about 150 non-zeros of 1296): F P F^T in ~2 n nnz operations
-    nz_col = np.empty((n, n), dtype=np.int64)
-    nz_val = np.empty((n, n))
-    nz_n = np.zeros(n, dtype=np.int64)
-    for a_ in range(na):
-        i = act[a_]
-        for k in range(n):
-            if f[i, k] != 0.0:
-                nz_col[i, nz_n[i]] = k
-                nz_val[i, nz_n[i]] = f[i, k]
-                nz_n[i] += 1
-    _sandwich(p, nz_col, nz_val, nz_n, act, na)
+    seg = iw[1:3]
+    ns = _runs(act, na, seg)
+    _f_rows(acc, T, osc, act, na, nz_col, nz_val, nz_n)
+    _sandwich(p, nz_col, nz_val, nz_n, act, na, seg, ns, g, gt)
     # Q
     for i in range(3):
         p[TH + i, TH + i] += q_a * T * T * T / 3.0
@@ -709,17 +789,20 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
     # transition, no process noise of its own (P has it)
     d_on = cfg[C_WARM_SIGMA] > 0.0 and (s[S_T] < cfg[C_WARM] or s[S_DON] > 0.0)
     dmat = s[S_D:S_D + n * n].reshape((n, n)) if d_on else np.zeros((1, 1))
-    kbuf = np.zeros(n)
     if d_on:
-        _sandwich(dmat, nz_col, nz_val, nz_n, act, na)
+        _sandwich(dmat, nz_col, nz_val, nz_n, act, na, seg, ns, g, gt)
     # -- measurements (sequential scalar updates on the error state dx)
     r_last = np.empty(9)
     _rot(chain, r_last)
     bv = np.empty(3)  # the vertical in the body frame: R^T gu
     for i in range(3):
         bv[i] = r_last[i] * gu[0] + r_last[3 + i] * gu[1] + r_last[6 + i] * gu[2]
-    dx = np.zeros(n)
-    ones = np.ones(n)
+    dx = fw[W_DX]
+    dx[:] = 0.0
+    # Of P only the upper triangle is kept by the scalar updates (full: the lower one is
+    # still valid; Q's motion blocks are not exactly symmetric, and the first update reads
+    # them as they are)
+    full = True
     idx = np.empty(4, dtype=np.int64)
     val = np.ones(4)
     nh = 4 if two else 3
@@ -751,8 +834,9 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         dr = warm * mis
         if sig_only:
             dr = -young[i]
-        _gated_update(p, dx, idx, val, nh, innov, cfg[C_VEL_VAR] + warm_r * mis, VC + i,
-                      cfg[C_GATE2], ones, no_yaw, gu, bv, act, na, dmat, dr, kbuf)
+        if _gated_update(p, dx, idx, val, nh, innov, cfg[C_VEL_VAR] + warm_r * mis, VC + i,
+                         cfg[C_GATE2], no_yaw, gu, bv, act, na, seg, ns, full, dmat, dr, fw):
+            full = False
     for i in range(3):  # position: p_est = mean path + displacement (+ y2) + dp
         idx[0], idx[1], idx[2], idx[3] = DP + i, PC + i, VY + i, VY2 + i
         innov = s[S_P + i] - s[S_PC + i] - s[S_Y + i] - (s[S_Y2 + i] if two else 0.0)
@@ -760,8 +844,9 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         dr = warm * mis
         if sig_only:  # the displacement is the slow band's (the last)
             dr = -young[i]
-        _gated_update(p, dx, idx, val, nh, innov, cfg[C_POS_VAR] + warm_r * mis, PC + i,
-                      cfg[C_GATE2], ones, no_yaw, gu, bv, act, na, dmat, dr, kbuf)
+        if _gated_update(p, dx, idx, val, nh, innov, cfg[C_POS_VAR] + warm_r * mis, PC + i,
+                         cfg[C_GATE2], no_yaw, gu, bv, act, na, seg, ns, full, dmat, dr, fw):
+            full = False
     if acc[A_GN] > 0:  # gyro: mean(gyro - LP(omega_est)) = d_omega + b_g
         ng = acc[A_GN]
         ybar = acc[A_GY] / ng
@@ -769,20 +854,11 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         for i in range(3):
             idx[0], idx[1] = OM + i, BG + i
             val[0], val[1] = 1.0, 1.0
-            if d_on:
-                _gain(p, idx, val, 2, r, 0, gu, bv, act, na, kbuf)
-                _excess_update(dmat, kbuf, idx, val, 2, 0.0, act, na)
-            _scalar_update(p, dx, idx, val, 2, acc[A_GZ + i] / ng - s[S_BG + i], r, ones,
-                           False, gu, bv, act, na)
+            if _scalar_update(p, dx, idx, val, 2, acc[A_GZ + i] / ng - s[S_BG + i], r, False,
+                              gu, bv, act, na, seg, ns, full, dmat, 0.0, fw):
+                full = False
     if acc[A_MN] > 0:  # magnetometer: yaw innovation = -gu . dtheta; yaw-only gain
         nm = acc[A_MN]
-        mask = np.zeros(n)
-        # the gain is projected in _yaw_update (mask only selects the rows)
-        for i in range(3):
-            mask[TH + i] = 1.0
-            mask[OM + i] = 1.0
-            mask[BA + i] = 1.0
-            mask[BG + i] = 1.0
         # The measured angle is that of the horizontal field, which a tilt error moves
         # too: with h_r the horizontal and d_r the vertical part of the reference
         # direction, angle = (-gu + d_r / |h_r|^2 h_r) . dtheta (tan(inclination) per rad
@@ -797,11 +873,11 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         idx[0], idx[1], idx[2] = TH, TH + 1, TH + 2
         for i in range(3):
             val[i] = -gu[i] + d_r / hr2 * (s[S_MREF + i] - d_r * gu[i])
-        if d_on:
-            _gain(p, idx, val, 3, cfg[C_MAG_VAR] / (hr2 * nm), 2, gu, bv, act, na, kbuf)
-            _excess_update(dmat, kbuf, idx, val, 3, 0.0, act, na)
-        _yaw_update(p, dx, idx, val, acc[A_MZ] / nm, cfg[C_MAG_VAR] / (hr2 * nm), mask,
-                    gu, bv, act, na)
+        if not full:  # the yaw update takes the whole of P (symmetric here)
+            _mirror(p, act, na, seg, ns, False)
+            full = True
+        _yaw_update(p, dx, idx, val, acc[A_MZ] / nm, cfg[C_MAG_VAR] / (hr2 * nm), gu, bv,
+                    act, na, seg, ns, dmat, fw)
     # -- injection
     th = np.empty(3)
     for i in range(3):
@@ -837,14 +913,18 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         s[S_Z2 + i] += dx[VZ2 + i]
         s[S_P + i] -= dx[DP + i]
         s[S_PC + i] += dx[PC + i]
-    # symmetrise (the active states: the others have no covariance)
-    for a_ in range(na):
-        i = act[a_]
-        for b_ in range(a_ + 1, na):
-            j = act[b_]
-            v = 0.5 * (p[i, j] + p[j, i])
-            p[i, j] = v
-            p[j, i] = v
+    # symmetrise (the active states: the others have no covariance); only the upper
+    # triangle kept: that one (0.5 (v + v) = v)
+    if full:
+        for a_ in range(na):
+            i = act[a_]
+            for b_ in range(a_ + 1, na):
+                j = act[b_]
+                v = 0.5 * (p[i, j] + p[j, i])
+                p[i, j] = v
+                p[j, i] = v
+    else:
+        _mirror(p, act, na, seg, ns, False)
     if acc[A_GN] > 0:
         s[S_GYRO] = 1.0
     if acc[A_MN] > 0:
@@ -857,14 +937,14 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
         s[S_YT] += T
     q_rate = q_a if s[S_GYRO] <= 0.0 else min(q_a, cfg[C_BG_WALK])
     if d_on:  # the reported sigma from P + D; D is dropped once it is negligible
-        pr = p.copy()
+        pr = g[:3, :3]  # the attitude block of P + D (TH = 0: what _sigmas reads)
         tr_p = 0.0
         tr_d = 0.0
         for i in range(3):
             tr_p += p[TH + i, TH + i]
             tr_d += dmat[TH + i, TH + i]
             for j in range(3):
-                pr[TH + i, TH + j] += dmat[TH + i, TH + j]
+                pr[TH + i, TH + j] = p[TH + i, TH + j] + dmat[TH + i, TH + j]
         _sigmas(p, gu, s, q_rate)
         yaw_sig = s[S_SIG + 1]  # the yaw sigma stays P's (its own floors, the magnetometer)
         _sigmas(pr, gu, s, q_rate)
@@ -880,33 +960,34 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h):  # type: ignore[n
 
 
 @_jit
-def _yaw_update(p, dx, idx, val, innov, r, mask, gu, bv, act, na):  # type: ignore[no-untyped-def]  # pragma: no cover
+def _yaw_update(p, dx, idx, val, innov, r, gu, bv, act, na, seg, ns, d, fw):  # type: ignore[no-untyped-def]  # pragma: no cover
     """Scalar yaw update whose gain is projected: attitude onto the vertical gu, rate and
     biases onto the body-frame vertical bv, nothing else (so a magnetic disturbance can
-    move yaw but not tilt). Joseph form (valid for any gain). Only the states act[:na]
-    are touched (the others have no covariance with the attitude: exact)."""
+    move yaw but not tilt). Joseph form (valid for any gain), on the whole of P (both
+    triangles: the caller symmetrises). Only the states act[:na] are touched (the others
+    have no covariance with the attitude: exact). With d of size > 1, the reported
+    covariance's excess takes the same gain (no misfit of its own)."""
     n = p.shape[0]
-    ph = np.zeros(n)
-    for a_ in range(na):
-        i = act[a_]
-        a = 0.0
-        for t in range(3):
-            a += p[i, idx[t]] * val[t]
-        ph[i] = a
-    hph = 0.0
-    for t in range(3):
-        hph += val[t] * ph[idx[t]]
+    ph, k, kd = fw[W_PH], fw[W_K], fw[W_KD]
+    hph = _times_h(p, idx, val, 3, act, na, True, ph)
     sv = hph + r
     if not (sv > 0.0):
         return
-    k = np.zeros(n)
+    k[:] = 0.0
+    kd[:] = 0.0
     for a_ in range(na):
         i = act[a_]
-        k[i] = ph[i] / sv * mask[i]
+        # the gain's rows: attitude, rate and biases (TH, OM, BA, BG come first)
+        k[i] = ph[i] / sv * (1.0 if i < BG + 3 else 0.0)
+        if i < BG + 3:
+            kd[i] = k[i]
     for blk, axis in ((TH, gu), (OM, bv), (BA, bv), (BG, bv)):
-        d = k[blk] * axis[0] + k[blk + 1] * axis[1] + k[blk + 2] * axis[2]
+        dd = k[blk] * axis[0] + k[blk + 1] * axis[1] + k[blk + 2] * axis[2]
         for i in range(3):
-            k[blk + i] = d * axis[i]
+            k[blk + i] = dd * axis[i]
+            kd[blk + i] = dd * axis[i]
+    if d.shape[0] > 1:
+        _excess_update(d, kd, idx, val, 3, 0.0, act, na, seg, ns, fw[W_DH])
     hdx = 0.0
     for t in range(3):
         hdx += val[t] * dx[idx[t]]
@@ -915,10 +996,11 @@ def _yaw_update(p, dx, idx, val, innov, r, mask, gu, bv, act, na):  # type: igno
         dx[i] += k[i] * nu
     for a_ in range(na):
         i = act[a_]
-        ki, phi = k[i], ph[i]
-        for b_ in range(na):
-            j = act[b_]
-            p[i, j] += -ki * ph[j] - phi * k[j] + sv * ki * k[j]
+        nki, phi, svk = -k[i], ph[i], sv * k[i]
+        pi = p[i]
+        for r_ in range(ns):
+            for j in range(seg[0, r_], seg[1, r_]):
+                pi[j] += nki * ph[j] - phi * k[j] + svk * k[j]
 
 
 @_jit_inline
@@ -1117,6 +1199,14 @@ def fused_block(a, a0, lo, m, total, coef, taps, h, omega, chain, renorm, first,
     q = np.empty(4)
     r9 = np.empty(9)
     sk9 = np.empty(9)
+    # _Work: the covariance work buffers of _update, once per block
+    wg = np.empty((N_ERR, N_ERR))
+    wgt = np.empty((N_ERR, N_ERR))
+    nz_col = np.empty((N_ERR, NZ_MAX), dtype=np.int64)
+    nz_val = np.empty((N_ERR, NZ_MAX))
+    nz_n = np.zeros(N_ERR, dtype=np.int64)
+    iw = np.zeros((3, N_ERR), dtype=np.int64)
+    fw = np.zeros((N_FW, N_ERR))
     if first == lo:  # sample lo (= 0) is emitted too: the starting state
         if s[S_SKIP0] > 0.0:  # a restored state: already filtered by the previous stream
             s[S_SKIP0] = 0.0
@@ -1127,7 +1217,8 @@ def fused_block(a, a0, lo, m, total, coef, taps, h, omega, chain, renorm, first,
                           imu_gyro, imu_mag, imu_ok, ptr, n_imu, mount, sos, zi, zi_unit,
                           counters, r9, sk9)
             if (lo + 1 + offset) % k_every == 0:
-                _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h)
+                _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, wg, wgt, nz_col,
+                        nz_val, nz_n, iw, fw)
         for c in range(4):
             q_out[0, c] = chain[c]
         for c in range(3):
@@ -1161,7 +1252,8 @@ def fused_block(a, a0, lo, m, total, coef, taps, h, omega, chain, renorm, first,
                           imu_mag, imu_ok, ptr, n_imu, mount, sos, zi, zi_unit, counters,
                           r9, sk9)
             if j == end and (j + 1 + offset) % k_every == 0:
-                _update(p, s, acc, cfg, q, wtmp, zi, zi_unit, gu, h)
+                _update(p, s, acc, cfg, q, wtmp, zi, zi_unit, gu, h, wg, wgt, nz_col, nz_val,
+                        nz_n, iw, fw)
                 s[S_OMPREV], s[S_OMPREV + 1], s[S_OMPREV + 2] = wtmp[0], wtmp[1], wtmp[2]
             for c in range(4):
                 q_out[o, c] = q[c]
