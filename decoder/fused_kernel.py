@@ -230,7 +230,9 @@ def _sigmas(p, gu, s, q_rate):  # type: ignore[no-untyped-def]  # pragma: no cov
 # memory, which the compiler vectorises) on work buffers allocated once per block
 # (`_Work` in fused_block). Every element is the same products summed in the same order
 # as the plain loops they replace, so the filter's output is unchanged bit for bit
-# (tests/test_attitude_startup.py holds digests of the outputs before).
+# (tests/test_attitude_startup.py holds digests of the outputs before). The inner loops
+# run over unsigned indices (np.uint64): with a signed one numba's negative-index
+# wraparound keeps LLVM from vectorising them (measured: scalar code, 2-3x slower).
 W_PH, W_K, W_KD, W_DH, W_DX = 0, 1, 2, 3, 4  # rows of the float work vector `fw`
 N_FW = 5
 NZ_MAX = 8  # most non-zeros in a row of F (the position rows: 3 + 3 + 2)
@@ -263,7 +265,7 @@ def _mirror(m, act, na, seg, ns, from_lower):  # type: ignore[no-untyped-def]  #
         i = act[a_]
         mi = m[i]
         for r_ in range(ns):
-            for j in range(max(seg[0, r_], i + 1), seg[1, r_]):
+            for j in range(np.uint64(max(seg[0, r_], i + 1)), np.uint64(seg[1, r_])):
                 if from_lower:
                     mi[j] = m[j, i]
                 else:
@@ -281,31 +283,31 @@ def _sandwich(m, nz_col, nz_val, nz_n, act, na, seg, ns, g, gt):  # type: ignore
         i = act[a_]
         gi = g[i]
         for r_ in range(ns):
-            for j in range(seg[0, r_], seg[1, r_]):
+            for j in range(np.uint64(seg[0, r_]), np.uint64(seg[1, r_])):
                 gi[j] = 0.0
         for t in range(nz_n[i]):
             fik = nz_val[i, t]
             mk = m[nz_col[i, t]]
             for r_ in range(ns):
-                for j in range(seg[0, r_], seg[1, r_]):
+                for j in range(np.uint64(seg[0, r_]), np.uint64(seg[1, r_])):
                     gi[j] += fik * mk[j]
     for a_ in range(na):
         i = act[a_]
         gi = g[i]
         for r_ in range(ns):
-            for j in range(seg[0, r_], seg[1, r_]):
+            for j in range(np.uint64(seg[0, r_]), np.uint64(seg[1, r_])):
                 gt[j, i] = gi[j]
     for b_ in range(na):
         j = act[b_]
         mj = m[j]
         for r_ in range(ns):
-            for i in range(seg[0, r_], min(seg[1, r_], j + 1)):
+            for i in range(np.uint64(seg[0, r_]), np.uint64(min(seg[1, r_], j + 1))):
                 mj[i] = 0.0
         for t in range(nz_n[j]):
             fjk = nz_val[j, t]
             gk = gt[nz_col[j, t]]
             for r_ in range(ns):
-                for i in range(seg[0, r_], min(seg[1, r_], j + 1)):
+                for i in range(np.uint64(seg[0, r_]), np.uint64(min(seg[1, r_], j + 1))):
                     mj[i] += gk[i] * fjk
     _mirror(m, act, na, seg, ns, True)
 
@@ -346,7 +348,7 @@ def _excess_update(d, k, h_idx, h_val, nh, dr, act, na, seg, ns, dh):  # type: i
         nki, dhi, cki = -k[i], dh[i], c * k[i]
         di = d[i]
         for r_ in range(ns):
-            for j in range(seg[0, r_], seg[1, r_]):
+            for j in range(np.uint64(seg[0, r_]), np.uint64(seg[1, r_])):
                 di[j] += nki * dh[j] - dhi * k[j] + cki * k[j]
 
 
@@ -394,10 +396,10 @@ def _scalar_update(p, dx, h_idx, h_val, nh, innov, r, no_yaw, gu, bv, act, na, s
         for r_ in range(ns):
             lo = max(seg[0, r_], i)
             if no_yaw:  # Joseph: P - k ph^T - ph k^T + (hPh + r) k k^T (any gain)
-                for j in range(lo, seg[1, r_]):
+                for j in range(np.uint64(lo), np.uint64(seg[1, r_])):
                     pi[j] = pi[j] - ki * ph[j] - phi * k[j] + svk * k[j]
             else:  # the optimal gain: P - k ph^T, symmetric
-                for j in range(lo, seg[1, r_]):
+                for j in range(np.uint64(lo), np.uint64(seg[1, r_])):
                     pi[j] = pi[j] - ki * ph[j]
     return True
 
@@ -999,7 +1001,7 @@ def _yaw_update(p, dx, idx, val, innov, r, gu, bv, act, na, seg, ns, d, fw):  # 
         nki, phi, svk = -k[i], ph[i], sv * k[i]
         pi = p[i]
         for r_ in range(ns):
-            for j in range(seg[0, r_], seg[1, r_]):
+            for j in range(np.uint64(seg[0, r_]), np.uint64(seg[1, r_])):
                 pi[j] += nki * ph[j] - phi * k[j] + svk * k[j]
 
 
