@@ -463,39 +463,19 @@ class FusedIntegrator(Magnus4Integrator):
         t, gyro, mag = imu.arrays()
         if t.shape[0] == 0:
             return
-        finite = np.isfinite(t) & np.isfinite(gyro).all(axis=1)
-        self.counters["imu_dropped_nonfinite"] += int((~finite).sum())
-        keep = np.flatnonzero(finite)
-        # in order: strictly after the previous accepted sample (sequentially)
-        order_ok = np.zeros(keep.shape[0], dtype=bool)
-        last = self._last_t
-        for n, i in enumerate(keep.tolist()):
-            if t[i] > last:
-                order_ok[n] = True
-                last = float(t[i])
-        self.counters["imu_dropped_out_of_order"] += int((~order_ok).sum())
-        keep = keep[order_ok]
-        if keep.shape[0]:
-            self._last_t = float(t[keep[-1]])
-        # late: the filter has already passed their time
-        late = t[keep] * self.rate <= (self.done - 1) + 1e-9
-        self.counters["imu_dropped_late"] += int(late.sum())
-        keep = keep[~late]
-        if not keep.shape[0]:
-            return
-        tk, gk, mk = t[keep], gyro[keep], mag[keep]
+        # one compiled pass (fused_kernel.imu_screen): a few dozen numpy calls on ~200
+        # samples a block were ~100 us of it (5 us per 50 force samples, BENCHMARKS.md)
+        counts = np.zeros(5, dtype=np.int64)
         limit = self.config.gyro_range_margin * self.config.gyro_range_dps * DEG
-        sat = (np.abs(gk) >= limit).any(axis=1)
-        self.counters["imu_dropped_saturated"] += int(sat.sum())
-        mag_ok: npt.NDArray[np.bool_] = np.asarray(np.isfinite(mk).all(axis=1))
-        if imu.mag is not None:
-            self.counters["imu_mag_dropped_nonfinite"] += int((~mag_ok).sum())
-        ok = np.where(sat, 0, 1) | np.where(mag_ok, 2, 0)
-        self._q_t = np.concatenate([self._q_t, tk])
-        self._q_gyro = np.ascontiguousarray(np.concatenate([self._q_gyro, gk]))
-        mk_used = np.where(mag_ok[:, None], mk, 0.0)
-        self._q_mag = np.ascontiguousarray(np.concatenate([self._q_mag, mk_used]))
-        self._q_ok = np.concatenate([self._q_ok, ok.astype(np.int64)])
+        self._q_t, self._q_gyro, self._q_mag, self._q_ok, last = fk.imu_screen(
+            t, gyro, mag, imu.mag is not None, self._last_t, self.rate,
+            (self.done - 1) + 1e-9, limit, self._q_t, self._q_gyro, self._q_mag, self._q_ok,
+            counts)
+        self._last_t = float(last)
+        for name, c in zip(("imu_dropped_nonfinite", "imu_dropped_out_of_order",
+                            "imu_dropped_late", "imu_dropped_saturated",
+                            "imu_mag_dropped_nonfinite"), counts.tolist(), strict=True):
+            self.counters[name] += c
 
     def attitude_counters(self) -> dict[str, int]:
         out = dict(self.counters)

@@ -341,14 +341,16 @@ def _times_h(m, h_idx, h_val, nh, act, na, full, mh):  # type: ignore[no-untyped
 def _excess_update(d, k, h_idx, h_val, nh, dr, act, na, seg, ns, dh):  # type: ignore[no-untyped-def]  # pragma: no cover
     """D = P_reported - P through a scalar update with the filter's gain k, whose true
     noise exceeds the one the gain assumed by dr: (I - k h^T) D (I - k h^T)^T + dr k k^T
-    (both covariances take the same Joseph update; P's own noise cancels). dh: work."""
-    c = _times_h(d, h_idx, h_val, nh, act, na, True, dh) + dr
+    (both covariances take the same Joseph update; P's own noise cancels). Of D only the
+    upper triangle (symmetric: D enters the reported sigma only; the caller mirrors it
+    once an update). dh: work."""
+    c = _times_h(d, h_idx, h_val, nh, act, na, False, dh) + dr
     for a_ in range(na):
         i = act[a_]
         nki, dhi, cki = -k[i], dh[i], c * k[i]
         di = d[i]
         for r_ in range(ns):
-            for j in range(np.uint64(seg[0, r_]), np.uint64(seg[1, r_])):
+            for j in range(np.uint64(max(seg[0, r_], i)), np.uint64(seg[1, r_])):
                 di[j] += nki * dh[j] - dhi * k[j] + cki * k[j]
 
 
@@ -880,6 +882,8 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_
             full = True
         _yaw_update(p, dx, idx, val, acc[A_MZ] / nm, cfg[C_MAG_VAR] / (hr2 * nm), gu, bv,
                     act, na, seg, ns, dmat, fw)
+    if d_on:  # the excess updates kept D's upper triangle
+        _mirror(dmat, act, na, seg, ns, False)
     # -- injection
     th = np.empty(3)
     for i in range(3):
@@ -1003,6 +1007,59 @@ def _yaw_update(p, dx, idx, val, innov, r, gu, bv, act, na, seg, ns, d, fw):  # 
         for r_ in range(ns):
             for j in range(np.uint64(seg[0, r_]), np.uint64(seg[1, r_])):
                 pi[j] += nki * ph[j] - phi * k[j] + svk * k[j]
+
+
+@_jit
+def imu_screen(t, gyro, mag, has_mag, last_t, rate, late_to, limit, q_t, q_gyro, q_mag, q_ok,  # type: ignore[no-untyped-def]
+               counts):  # pragma: no cover - compiled
+    """The IMU samples (t (M,), gyro (M, 3), mag (M, 3)) screened and appended to the queue
+    (q_t, q_gyro, q_mag, q_ok): dropped if t or the gyro is not finite (counts[0]), not
+    strictly after the last accepted time last_t (counts[1]: out of order) or at most
+    late_to in samples (t rate, counts[2]: the filter has passed it); a gyro sample with a
+    component at or above limit is kept, flagged unusable (counts[3]); a magnetometer
+    sample not finite likewise (ok bit 2 clear, counted in counts[4] if has_mag). Returns
+    the new queue arrays and the last accepted time."""
+    n = t.shape[0]
+    m0 = q_t.shape[0]
+    nt = np.empty(m0 + n)
+    ng = np.empty((m0 + n, 3))
+    nm = np.empty((m0 + n, 3))
+    nok = np.empty(m0 + n, dtype=np.int64)
+    for i in range(m0):
+        nt[i] = q_t[i]
+        nok[i] = q_ok[i]
+        for c in range(3):
+            ng[i, c] = q_gyro[i, c]
+            nm[i, c] = q_mag[i, c]
+    m = m0
+    for i in range(n):
+        if not (np.isfinite(t[i]) and np.isfinite(gyro[i, 0]) and np.isfinite(gyro[i, 1])
+                and np.isfinite(gyro[i, 2])):
+            counts[0] += 1
+            continue
+        if not t[i] > last_t:
+            counts[1] += 1
+            continue
+        last_t = t[i]
+        if t[i] * rate <= late_to:
+            counts[2] += 1
+            continue
+        ok = 1
+        if abs(gyro[i, 0]) >= limit or abs(gyro[i, 1]) >= limit or abs(gyro[i, 2]) >= limit:
+            counts[3] += 1
+            ok = 0
+        mag_ok = np.isfinite(mag[i, 0]) and np.isfinite(mag[i, 1]) and np.isfinite(mag[i, 2])
+        if mag_ok:
+            ok |= 2
+        elif has_mag:
+            counts[4] += 1
+        nt[m] = t[i]
+        nok[m] = ok
+        for c in range(3):
+            ng[m, c] = gyro[i, c]
+            nm[m, c] = mag[i, c] if mag_ok else 0.0
+        m += 1
+    return nt[:m], ng[:m], nm[:m], nok[:m], last_t
 
 
 @_jit_inline
