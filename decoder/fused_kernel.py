@@ -603,10 +603,11 @@ def _band_idx(b, i, out):  # type: ignore[no-untyped-def]  # pragma: no cover - 
 
 @_jit
 def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_val, nz_n,  # type: ignore[no-untyped-def]
-            iw, fw):  # pragma: no cover
+            iw, fw, mo, fv):  # pragma: no cover
     """Covariance propagation over the accumulated samples, measurement updates,
     injection of the correction into chain (4,), omega (3,) and the nominal states.
-    g, gt, nz_col, nz_val, nz_n, iw, fw: work buffers (_Work in fused_block)."""
+    g, gt, nz_col, nz_val, nz_n, iw, fw, mo, fv: work buffers (_Work in fused_block; an
+    allocation in here cost ~0.1-0.3 us each, a dozen of them an update)."""
     n_s = acc[A_N]
     if n_s <= 0:
         return
@@ -687,7 +688,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_
                     s[k_su2 + i] *= 1.0 + cfg[C_VAR_MARGIN] * math.sqrt(2.0 / n_eff)
     # -- transition (F: _f_rows)
     n = N_ERR
-    rbar = np.empty(9)
+    rbar = fv[0]
     for i in range(9):
         rbar[i] = acc[A_RSUM + i] / n_s
     # motion model per axis (z, y = z', u = z''): u' = -a0 z - a1 y - a2 u + white, poles
@@ -696,12 +697,12 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_
     # process), F = expm(A T) by scaling and squaring.
     zeta = cfg[C_ZETA]
     nb = 2 if two else 1
-    osc = np.empty((2, 3, 4, 4))  # per band and axis: F of (w, z, y, u)
-    qm = np.empty((2, 3, 4, 4))  # per band and axis: Q
-    sig = np.empty((4, 4))
-    fs_ = np.empty((4, 4))
+    osc = mo[0]  # per band and axis: F of (w, z, y, u)
+    qm = mo[1]  # per band and axis: Q
+    sig = mo[2, 0, 0]
+    fs_ = mo[2, 0, 1]
     order4 = cfg[C_ORDER] > 3.5
-    comp = np.zeros(4)
+    comp = fv[1, :4]
     for b in range(nb):
         o4 = order4 and b == 0  # the slow band is always of order 3
         k_key = S_OSC_KEY if b == 0 else S_OSC2_KEY
@@ -741,7 +742,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_
             s[k_key + i] = s[k_tau + i]
             s[k_key + 3 + i] = s[k_su2 + i]
             s[k_key + 6] = T
-    idx4 = np.empty(4, dtype=np.int64)
+    idx4 = iw[3, :4]
     # P = F P F^T (F is identity but for a few blocks: _f_rows)
     # Active states: the gyro bias has no covariance with anything before the first gyro
     # sample, nor has the unused motion state of order 3: skipping them is exact and
@@ -792,13 +793,13 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_
     # The reported covariance's excess D over P (start-up, C_WARM_SIGMA): the same
     # transition, no process noise of its own (P has it)
     d_on = cfg[C_WARM_SIGMA] > 0.0 and (s[S_T] < cfg[C_WARM] or s[S_DON] > 0.0)
-    dmat = s[S_D:S_D + n * n].reshape((n, n)) if d_on else np.zeros((1, 1))
+    dmat = s[S_D:S_D + n * n].reshape((n, n)) if d_on else s[S_D:S_D + 1].reshape((1, 1))
     if d_on:
         _sandwich(dmat, nz_col, nz_val, nz_n, act, na, seg, ns, g, gt)
     # -- measurements (sequential scalar updates on the error state dx)
-    r_last = np.empty(9)
+    r_last = fv[2]
     _rot(chain, r_last)
-    bv = np.empty(3)  # the vertical in the body frame: R^T gu
+    bv = fv[3, :3]  # the vertical in the body frame: R^T gu
     for i in range(3):
         bv[i] = r_last[i] * gu[0] + r_last[3 + i] * gu[1] + r_last[6 + i] * gu[2]
     dx = fw[W_DX]
@@ -807,8 +808,9 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_
     # still valid; Q's motion blocks are not exactly symmetric, and the first update reads
     # them as they are)
     full = True
-    idx = np.empty(4, dtype=np.int64)
-    val = np.ones(4)
+    idx = iw[3, 4:8]
+    val = fv[4, :4]
+    val[:] = 1.0
     nh = 4 if two else 3
     # Start-up: while the motion model is still at its initial guess (the adaptation has
     # seen little of the motion), the gravity condition's error is the model's misfit,
@@ -825,7 +827,8 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_
     # youth in seconds, a wave buoy in minutes (docs/decoder.md, "Start-up").
     sig_only = cfg[C_WARM_SIGMA] > 0.0
     warm_r = 0.0 if sig_only else warm
-    young = np.zeros(3)  # per axis
+    young = fv[5, :3]  # per axis
+    young[:] = 0.0
     for i in range(3 if sig_only else 0):
         tau_a = math.sqrt(max(s[S_SV2 + i], cfg[C_SU_MIN] ** 2) / max(s[S_SA2 + i], 1e-12))
         n_eff = max(s[S_T] / (math.pi * tau_a), 1.0)
@@ -885,7 +888,7 @@ def _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, g, gt, nz_col, nz_
     if d_on:  # the excess updates kept D's upper triangle
         _mirror(dmat, act, na, seg, ns, False)
     # -- injection
-    th = np.empty(3)
+    th = fv[6, :3]
     for i in range(3):
         th[i] = dx[TH + i]
     ang = math.sqrt(th[0] * th[0] + th[1] * th[1] + th[2] * th[2])
@@ -1264,8 +1267,10 @@ def fused_block(a, a0, lo, m, total, coef, taps, h, omega, chain, renorm, first,
     nz_col = np.empty((N_ERR, NZ_MAX), dtype=np.int64)
     nz_val = np.empty((N_ERR, NZ_MAX))
     nz_n = np.zeros(N_ERR, dtype=np.int64)
-    iw = np.zeros((3, N_ERR), dtype=np.int64)
+    iw = np.zeros((4, N_ERR), dtype=np.int64)
     fw = np.zeros((N_FW, N_ERR))
+    mo = np.empty((3, 2, 3, 4, 4))
+    fv = np.empty((7, 9))
     if first == lo:  # sample lo (= 0) is emitted too: the starting state
         if s[S_SKIP0] > 0.0:  # a restored state: already filtered by the previous stream
             s[S_SKIP0] = 0.0
@@ -1277,7 +1282,7 @@ def fused_block(a, a0, lo, m, total, coef, taps, h, omega, chain, renorm, first,
                           counters, r9, sk9)
             if (lo + 1 + offset) % k_every == 0:
                 _update(p, s, acc, cfg, chain, omega, zi, zi_unit, gu, h, wg, wgt, nz_col,
-                        nz_val, nz_n, iw, fw)
+                        nz_val, nz_n, iw, fw, mo, fv)
         for c in range(4):
             q_out[0, c] = chain[c]
         for c in range(3):
@@ -1312,7 +1317,7 @@ def fused_block(a, a0, lo, m, total, coef, taps, h, omega, chain, renorm, first,
                           r9, sk9)
             if j == end and (j + 1 + offset) % k_every == 0:
                 _update(p, s, acc, cfg, q, wtmp, zi, zi_unit, gu, h, wg, wgt, nz_col, nz_val,
-                        nz_n, iw, fw)
+                        nz_n, iw, fw, mo, fv)
                 s[S_OMPREV], s[S_OMPREV + 1], s[S_OMPREV + 2] = wtmp[0], wtmp[1], wtmp[2]
             for c in range(4):
                 q_out[o, c] = q[c]
