@@ -321,16 +321,24 @@ def _el(m, i, j, full):  # type: ignore[no-untyped-def]  # pragma: no cover - co
 
 
 @_jit
-def _times_h(m, h_idx, h_val, nh, act, na, full, mh):  # type: ignore[no-untyped-def]  # pragma: no cover
+def _times_h(m, h_idx, h_val, nh, act, na, seg, ns, full, mh):  # type: ignore[no-untyped-def]  # pragma: no cover
     """mh = m h over the active states (mh (N_ERR,) zero elsewhere); returns h^T m h. h:
-    the sparse row h_val on h_idx[:nh]; full: as _el."""
+    the sparse row h_val on h_idx[:nh]; full: as _el; seg[:, :ns]: the runs of act."""
     mh[:] = 0.0
-    for a_ in range(na):
-        i = act[a_]
-        acc = 0.0
-        for t in range(nh):
-            acc += _el(m, i, h_idx[t], full) * h_val[t]
-        mh[i] = acc
+    # term by term (the order of each mh[i]'s sum is that of h), so that the upper
+    # triangle's part (row h_idx[t] from the diagonal on) is a contiguous run
+    for t in range(nh):
+        hk, hv = h_idx[t], h_val[t]
+        mk = m[hk]
+        for a_ in range(na):
+            i = act[a_]
+            if i > hk and not full:
+                break
+            mh[i] += m[i, hk] * hv
+        if not full:
+            for r_ in range(ns):
+                for i in range(np.uint64(max(seg[0, r_], hk + 1)), np.uint64(seg[1, r_])):
+                    mh[i] += mk[i] * hv
     hmh = 0.0
     for t in range(nh):
         hmh += h_val[t] * mh[h_idx[t]]
@@ -344,7 +352,7 @@ def _excess_update(d, k, h_idx, h_val, nh, dr, act, na, seg, ns, dh):  # type: i
     (both covariances take the same Joseph update; P's own noise cancels). Of D only the
     upper triangle (symmetric: D enters the reported sigma only; the caller mirrors it
     once an update). dh: work."""
-    c = _times_h(d, h_idx, h_val, nh, act, na, False, dh) + dr
+    c = _times_h(d, h_idx, h_val, nh, act, na, seg, ns, False, dh) + dr
     for a_ in range(na):
         i = act[a_]
         nki, dhi, cki = -k[i], dh[i], c * k[i]
@@ -371,7 +379,7 @@ def _scalar_update(p, dx, h_idx, h_val, nh, innov, r, no_yaw, gu, bv, act, na, s
     Returns False (no change) when the innovation variance is not positive."""
     n = p.shape[0]
     ph, k = fw[W_PH], fw[W_K]
-    sv = _times_h(p, h_idx, h_val, nh, act, na, full, ph) + r
+    sv = _times_h(p, h_idx, h_val, nh, act, na, seg, ns, full, ph) + r
     if not (sv > 0.0):
         return False
     hdx = 0.0
@@ -978,7 +986,7 @@ def _yaw_update(p, dx, idx, val, innov, r, gu, bv, act, na, seg, ns, d, fw):  # 
     covariance's excess takes the same gain (no misfit of its own)."""
     n = p.shape[0]
     ph, k, kd = fw[W_PH], fw[W_K], fw[W_KD]
-    hph = _times_h(p, idx, val, 3, act, na, True, ph)
+    hph = _times_h(p, idx, val, 3, act, na, seg, ns, True, ph)
     sv = hph + r
     if not (sv > 0.0):
         return
