@@ -126,3 +126,52 @@ def test_start_up_sigma_only_mode_is_validated_and_snapshotted() -> None:
     with pytest.raises(ValueError, match="attitude state version 3 not supported"):
         StreamDecoder(MODEL, RATE, attitude_config=cfg).set_state(
             out1.quat[-1], out1.body_rate[-1], attitude_state=dict(state, version=3))
+
+
+# sha256 (first 32 hex digits) of quat, acc and eps of main at 32a4a7f (before the covariance
+# work was restructured in decoder.fused_kernel), 10 s of paper-table1 with 0.4 mN of force
+# noise in blocks of 1000, per bench preset (bench/bench_decode.py --fused). Recorded on
+# x86-64 (numpy's Generator and libm's sin/cos feed the simulation: another platform may
+# need them re-recorded from that commit).
+ESTIMATE_DIGESTS = {
+    "default-noimu": ("table3", None, "374a57ab9523013b3d1c0223fbeb3b1c"),
+    "default-table3": ("table3", "table3", "a70fcc3a9a4b266601b2cdf66556fbb5"),
+    "wt901": ("wt901", "wt901", "0041ca1df350b3412276d1956dd20463"),
+    "table3-dph": ("table3-dph", "table3-dph", "cb3a7c74cac298ead48e73060426acca"),
+}
+# the tilt sigma summed over the samples, same runs (D's excess updates now keep its upper
+# triangle: the same to ~1e-13 relative; the estimate above bit for bit)
+SIGMA_SUMS = {"default-noimu": 114.98058719557099, "default-table3": 102.90251556522867,
+              "wt901": 232.87741562325738, "table3-dph": 167.66797327915074}
+
+
+def test_the_estimate_is_bit_identical_to_before_the_kernel_was_restructured() -> None:
+    import hashlib
+    import itertools
+
+    from config.presets import load_model
+
+    model = load_model("paper-sim")
+    motion = simulate(SCENARIOS["paper-table1"], RATE, 10.0)
+    forces = forward_forces(model, motion.acc, motion.eps, motion.quat)
+    forces = forces + np.random.default_rng(1).normal(0.0, 4e-4, forces.shape)
+    imu_motion = simulate(SCENARIOS["paper-table1"], 200.0, 10.0)
+    n, block = forces.shape[0], 1000
+    for label, (preset, kind, digest) in ESTIMATE_DIGESTS.items():
+        parts: list[ImuInput | None] = [None] * (n // block)
+        if kind is not None:
+            o = ImuSimulator(200.0, ImuErrorModel.preset(kind), seed=1).apply(imu_motion)
+            edges = np.searchsorted(o.t * RATE, np.arange(0, n + block, block) - 0.5)
+            parts = [ImuInput(o.t[a:b], o.gyro[a:b], o.acc[a:b], o.mag[a:b])
+                     for a, b in itertools.pairwise(edges.tolist())][:n // block]
+        dec = StreamDecoder(model, RATE, attitude_config=AttitudeConfig.for_imu(preset))
+        outs = [dec.push(forces[i:i + block], imu=parts[c])
+                for c, i in enumerate(range(0, n, block))]
+        outs.append(dec.flush())
+        h = hashlib.sha256()
+        for k in ("quat", "acc", "eps"):
+            h.update(np.ascontiguousarray(
+                np.concatenate([getattr(o, k) for o in outs if len(o)])).tobytes())
+        assert h.hexdigest()[:32] == digest, label
+        sig = float(np.concatenate([o.attitude_sigma for o in outs if len(o)])[:, 0].sum())
+        assert sig == pytest.approx(SIGMA_SUMS[label], rel=1e-12), label
