@@ -162,8 +162,8 @@ def test_the_estimate_is_bit_identical_to_before_the_kernel_was_restructured() -
         if kind is not None:
             o = ImuSimulator(200.0, ImuErrorModel.preset(kind), seed=1).apply(imu_motion)
             edges = np.searchsorted(o.t * RATE, np.arange(0, n + block, block) - 0.5)
-            parts = [ImuInput(o.t[a:b], o.gyro[a:b], o.acc[a:b], o.mag[a:b])
-                     for a, b in itertools.pairwise(edges.tolist())][:n // block]
+            cuts = list(itertools.pairwise(edges.tolist()))[:n // block]
+            parts = [ImuInput(o.t[a:b], o.gyro[a:b], o.acc[a:b], o.mag[a:b]) for a, b in cuts]
         dec = StreamDecoder(model, RATE, attitude_config=AttitudeConfig.for_imu(preset))
         outs = [dec.push(forces[i:i + block], imu=parts[c])
                 for c, i in enumerate(range(0, n, block))]
