@@ -2,18 +2,22 @@
 
 A service that runs for months must not grow. Two modes:
 
-- `--mode replay` (default): `--hours` of 1 kHz data (a recording of the simulated
-  sensor, `--loop-s` long, played in a loop with indices continuing) go through the
-  whole chain (acquire with the replay source, decode, record) at `--speed` times real
-  time, with files rotating (`--rotate-mb`) and retention pruning (`--keep-gb`) as
-  configured. Samples in = what the acquisition published (its status counters);
-  samples out = raw/forces and decoded samples found in the recordings, each file
-  scanned as soon as it is closed (before retention deletes it), with holes counted.
-  If the chain cannot take `--speed`, the losses show (the bus drops, never blocks).
-  `--speed 0`: as fast as the chain goes, lossless: the replay source publishes as fast
-  as possible and `bus.lossless = true` makes the acquisition's and the decoder's
-  publishers wait for the slowest subscriber (back-pressure) instead of dropping; the
-  run ends when `--hours` of data have been recorded (or at `--max-wall`).
+- `--mode replay` (default): `--hours` of data at `--rate` (1 kHz by default; a
+  recording of the simulated sensor at that rate, `--loop-s` long, played in a loop with
+  indices continuing) go through the whole chain (acquire with the replay source,
+  decode, record) at `--speed` times real time, with files rotating (`--rotate-mb`) and
+  retention pruning (`--keep-gb`) as configured. Samples in = what the acquisition
+  published (its status counters); samples out = raw/forces and decoded samples found in
+  the recordings, each file scanned as soon as it is closed (before retention deletes
+  it), with holes counted. If the chain cannot take `--speed`, the losses show (the bus
+  drops, never blocks). `--speed 0`: as fast as the chain goes, lossless: the replay
+  source publishes as fast as possible and `bus.lossless = true` makes the acquisition's
+  and the decoder's publishers wait for the slowest subscriber (back-pressure) instead
+  of dropping; the run ends when `--hours` of data have been recorded (or at
+  `--max-wall`).
+  At 200 kHz (`--rate 200000`: 1.9 MB raw/forces messages of 100 ms) the defaults
+  scale: a 10 s loop (`--loop-s`, 2 M samples), 256 MB files and 2 GB kept; the run
+  refuses to start if those (plus the loop) do not fit in a quarter of the free disk.
 - `--mode sim`: the daemon's default sources (the simulated sensor at `--rate`, 1 kHz
   by default, and the simulated IMU at 200 Hz), the default fused decoder and the
   recorder, paced in real time for `--seconds`, files rotated every `--rotate-minutes`
@@ -28,18 +32,30 @@ floors (the minimum of each `--window` seconds: what stays resident between thos
 buffers), each as slope x duration / median RSS. `--analyse FILE.json` prints the
 table again from a saved series.
 
+The daemon's log (stderr) goes to a file in the run's folder; the report quotes the
+recorder's heap switch (recording.heap.pin_thresholds, logged once at the first message
+above 256 KB: `Recorder.adaptive_heap`) and when it came, or says it did not happen,
+and counts the WARNING/ERROR lines. `--nice N` lowers the priority of the bench and the
+daemon (inherited by every child): a memory soak on a shared machine, next to timing
+benchmarks; its wall speed then says little (the report gives samples/s anyway).
+
     .venv/bin/python bench/bench_soak.py --hours 24 --speed 0 --max-wall 1380 --every 5
     .venv/bin/python bench/bench_soak.py --speed 0 --backlog-s 0 --keep-gb 2 --json soak.json
     .venv/bin/python bench/bench_soak.py --hours 24 --speed 100
+    .venv/bin/python bench/bench_soak.py --rate 200000 --hours 8 --speed 0 --nice 19 \
+        --max-wall 4200 --every 5 --json soak200.json
     .venv/bin/python bench/bench_soak.py --mode sim --seconds 5400 --warmup 120 --json rt.json
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import itertools
 import json
 import os
+import re
+import shutil
 import signal
 import socket
 import statistics
@@ -176,6 +192,38 @@ def _fds(pid: int) -> int:
         return -1
 
 
+HEAP_SWITCH = "now come from the heap"  # recording.writer's INFO line at the switch
+_LOG_TIME = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) (\w+) ")
+
+
+def read_log(path: Path, t0_wall: float) -> dict[str, object]:
+    """What the daemon's log says about the soak: the recorder's heap switch (its INFO
+    line, and when it came, in s after the sampling started: logging's asctime is local
+    time to the ms), and how many WARNING / ERROR lines there were (the first few kept)."""
+    out: dict[str, object] = {"heap_switch": None, "heap_switch_s": None,
+                              "warnings": 0, "errors": 0, "problems": []}
+    try:
+        lines = path.read_text(errors="replace").splitlines()
+    except OSError:
+        return out
+    problems: list[str] = []
+    for line in lines:
+        m = _LOG_TIME.match(line)
+        if m is None:
+            continue
+        level = m.group(2)
+        if HEAP_SWITCH in line and out["heap_switch"] is None:
+            out["heap_switch"] = line
+            at = datetime.datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f")
+            out["heap_switch_s"] = at.timestamp() - t0_wall  # naive = local, as logged
+        if level in ("WARNING", "ERROR", "CRITICAL"):
+            out["warnings" if level == "WARNING" else "errors"] += 1  # type: ignore[operator]
+            if len(problems) < 5:
+                problems.append(line)
+    out["problems"] = problems
+    return out
+
+
 class FileScanner:
     """Samples of raw/forces and decoded in closed recordings, with continuity."""
 
@@ -227,16 +275,22 @@ def main() -> int:
     ap.add_argument("--hours", type=float, default=24.0, help="replay: hours of data")
     ap.add_argument("--speed", type=float, default=100.0,
                     help="replay: x real time; 0 = as fast as the chain goes, lossless")
-    ap.add_argument("--loop-s", type=float, default=60.0, help="replay: recording length")
-    ap.add_argument("--rotate-mb", type=float, default=50.0)
-    ap.add_argument("--keep-gb", type=float, default=0.5)
+    ap.add_argument("--loop-s", type=float, default=None,
+                    help="replay: recording length, s (default: 60, at most 2 M samples)")
+    ap.add_argument("--rotate-mb", type=float, default=None,
+                    help="replay: recorder.rotate_mb (default: 50; 256 above 10 kHz)")
+    ap.add_argument("--keep-gb", type=float, default=None,
+                    help="replay: recorder.keep_gb (default: 0.5; 2 above 10 kHz)")
     ap.add_argument("--backlog-s", type=float, default=None,
                     help="bus.backlog_s for the run (default: the daemon's, 30 s)")
     ap.add_argument("--max-wall", type=float, default=900.0,
                     help="replay: stop after this many seconds of wall time anyway")
     ap.add_argument("--seconds", type=float, default=300.0, help="sim: duration")
     ap.add_argument("--rate", type=float, default=1000.0,
-                    help="sim: DAQ sample rate, Hz (the daemon's default: 1000)")
+                    help="DAQ sample rate, Hz (the daemon's default: 1000); replay: of the "
+                         "loop recording, and --hours count hours of data at it")
+    ap.add_argument("--nice", type=int, default=0,
+                    help="add this to the bench's and the daemon's niceness (19: lowest)")
     ap.add_argument("--rotate-minutes", type=float, default=10.0,
                     help="sim: recorder.rotate_minutes (the daemon's default: 60)")
     ap.add_argument("--every", type=float, default=10.0, help="sampling period, s")
@@ -253,15 +307,36 @@ def main() -> int:
         print_memory_table({k: [tuple(r) for r in v] for k, v in saved.items()},
                            args.warmup, args.window)
         return 0
+    if args.rate <= 0:
+        ap.error(f"--rate {args.rate:g}: must be > 0 Hz")
+    fast = args.rate > 10000  # 200 kHz class: MB messages, tens of MB/s to disk
+    if args.loop_s is None:
+        args.loop_s = min(60.0, 2e6 / args.rate)  # 10 s at 200 kHz: 2 M samples
+    if args.rotate_mb is None:
+        args.rotate_mb = 256.0 if fast else 50.0
+    if args.keep_gb is None:
+        args.keep_gb = 2.0 if fast else 0.5
+    if args.nice:
+        os.nice(args.nice)  # inherited by `sixaxis run` and its children
 
     tmp = Path(tempfile.mkdtemp(prefix="sixaxis-soak-"))
+    if args.mode == "replay":
+        # The loop (lz4: about the raw size, 12 x 8 B per sample) plus what retention
+        # keeps plus the open file: the disk stays bounded, well under what is free.
+        need = (args.loop_s * args.rate * 96 + args.keep_gb * 1e9 + 2 * args.rotate_mb * 1e6)
+        free = shutil.disk_usage(tmp).free
+        if need > free / 4:
+            shutil.rmtree(tmp, ignore_errors=True)
+            ap.error(f"--loop-s {args.loop_s:g} at --rate {args.rate:g} with --keep-gb "
+                     f"{args.keep_gb:g} needs up to {need / 1e9:.1f} GB in {tmp.parent}: "
+                     f"more than a quarter of the {free / 1e9:.1f} GB free")
     p1, p2, p3 = _free_ports(3)
     rec = tmp / "rec"
     if args.mode == "replay":
         sys.path.insert(0, str(Path(__file__).resolve().parent))
         from bench_latency import make_recording
 
-        src = make_recording(1000.0, args.loop_s, 100.0, tmp / "src")
+        src = make_recording(args.rate, args.loop_s, 100.0, tmp / "src")
         wall = (min(args.hours * 3600 / args.speed, args.max_wall) if args.speed > 0
                 else args.max_wall)
         daq = f"replay://{src}?speed={args.speed:g}&loop=true"
@@ -282,14 +357,18 @@ def main() -> int:
         + "[bus]\n"
         + (f"backlog_s = {args.backlog_s:g}\n" if args.backlog_s is not None else "")
         + ("lossless = true\n" if args.mode == "replay" and args.speed == 0 else ""))
+    log_path = tmp / "daemon.log"  # every child's stderr (the supervisor passes it on)
+    log_file = log_path.open("w")
     run = subprocess.Popen([sys.executable, "-m", "sixaxis.cli", "run", "--config", str(cfg),
-                            "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            "--quiet"], stdout=subprocess.PIPE, stderr=log_file,
                            text=True, cwd=tmp)
+    log_file.close()  # the child has its own copy
     scanner = FileScanner(rec)
     series: dict[str, list[tuple[float, float, float, int]]] = {}
     smaps: dict[str, list[tuple[float, dict[str, int]]]] = {}
     counters: dict[str, dict[str, int]] = {}
-    target = args.hours * 3600 * 1000  # samples of 1 kHz data
+    target = args.hours * 3600 * args.rate  # samples of data at --rate
+    t0_wall = time.time()
     try:
         deadline = time.monotonic() + 600  # decode compiles its kernels before acquire starts
         kids: dict[int, str] = {}
@@ -302,6 +381,7 @@ def main() -> int:
         series = {name: [] for name in kids.values()}
         smaps = {name: [] for name in kids.values()}
         t0 = time.monotonic()
+        t0_wall = time.time()
         last_dump = t0
         while time.monotonic() - t0 < wall and run.poll() is None:
             if (args.mode == "replay"
@@ -333,16 +413,20 @@ def main() -> int:
     scanner.scan(final=True)
     # The final status of each service (written into the recording at the stop).
     counters = scanner.status
+    logged = read_log(log_path, t0_wall)
+    niced = f", niced {os.nice(0)}" if os.nice(0) else ""
+    rate_k = f"{args.rate / 1000:g} kHz"
 
     if args.mode == "replay":
-        data_h = counters.get("acquire", {}).get("force_samples", 0) / 1000.0 / 3600.0
+        data_h = counters.get("acquire", {}).get("force_samples", 0) / args.rate / 3600.0
         print(f"soak (replay): {elapsed:.0f} s of wall time at {args.speed:g} x real time "
-              f"= {data_h:.2f} h of 1 kHz data (target {args.hours:g} h), files of "
-              f"{args.rotate_mb:g} MB, keep {args.keep_gb:g} GB; sampled every "
-              f"{args.every:g} s, baseline after {args.warmup:g} s")
+              f"= {data_h:.2f} h of {rate_k} data (target {args.hours:g} h; a "
+              f"{args.loop_s:g} s loop), files of {args.rotate_mb:g} MB, keep "
+              f"{args.keep_gb:g} GB; sampled every {args.every:g} s, baseline after "
+              f"{args.warmup:g} s{niced}")
     else:
         print(f"soak (sim): {elapsed:.0f} s at {args.rate:g} Hz x 12 channels (+ IMU 200 Hz), "
-              f"sampled every {args.every:g} s, baseline after {args.warmup:g} s")
+              f"sampled every {args.every:g} s, baseline after {args.warmup:g} s{niced}")
     print_memory_table(series, args.warmup, args.window)
     acq = counters.get("acquire", {})
     r = counters.get("recorder", {})
@@ -370,22 +454,41 @@ def main() -> int:
     dec = counters.get("decoder", {})
     lost = {k: v for k, v in dec.items() if "lost" in k or "missed" in k}
     print(f"decoder (final status): {lost}")
-    if args.mode == "replay":
-        fs = acq.get("force_samples", 0)
-        print(f"data: {fs / 3.6e6:.2f} h of 1 kHz data in {elapsed:.0f} s of wall time = "
-              f"{fs / 1000 / max(elapsed, 1e-9):.0f} x real time")
+    fs = int(acq.get("force_samples", 0))
+    lost_raw = fs - scanner.samples["raw/forces"]
+    lost_dec = fs - scanner.samples["decoded"]
+    print(f"lost (samples in - samples out): raw/forces {lost_raw}, decoded {lost_dec}; "
+          f"recorder dropped {r.get('dropped', '?')}, missed upstream "
+          f"{r.get('missed_upstream', '?')}")
+    if logged["heap_switch"] is not None:
+        print(f"recorder heap switch: yes, {logged['heap_switch_s']:.1f} s after the "
+              f"sampling started (negative: before it): {logged['heap_switch']}")
+    else:
+        print("recorder heap switch: no (no message above 256 KB, or not glibc)")
+    print(f"daemon log: {logged['warnings']} WARNING, {logged['errors']} ERROR lines"
+          + "".join(f"\n  {line}" for line in logged["problems"]))  # type: ignore[attr-defined]
+    print(f"data: {fs / args.rate / 3600:.2f} h of {rate_k} data in {elapsed:.0f} s of wall "
+          f"time = {fs / max(elapsed, 1e-9):,.0f} samples/s = "
+          f"{fs / args.rate / max(elapsed, 1e-9):.2f} x real time{niced}")
+    report = {
+        "mode": args.mode, "rate_hz": args.rate, "speed": args.speed, "nice": os.nice(0),
+        "elapsed_s": elapsed, "samples_in": fs, "samples_out": dict(scanner.samples),
+        "holes": dict(scanner.holes), "lost": {"raw/forces": lost_raw, "decoded": lost_dec},
+        "recorder": r, "decoder_lost": lost, "files_scanned": scanner.files,
+        "samples_per_s": fs / max(elapsed, 1e-9), **logged,
+        "memory": {name: memory_figures(rows, args.warmup, args.window)
+                   for name, rows in series.items()},
+    }
     for line in out.splitlines():
         if line.startswith("self-check"):
             print(line)
     if not args.keep:
-        import shutil
-
         shutil.rmtree(tmp, ignore_errors=True)
     if args.json is not None:
         args.json.write_text(json.dumps({"series": series, "smaps": smaps,
                                          "counters": counters,
                                          "samples": scanner.samples,
-                                         "holes": scanner.holes}))
+                                         "holes": scanner.holes, "report": report}))
     return 0
 
 
