@@ -1,9 +1,12 @@
-"""bench/bench_soak.py's growth figures: a trend shows, chunk-buffer scatter does not."""
+"""bench/bench_soak.py: its growth figures (a trend shows, chunk-buffer scatter does not)
+and a short 200 kHz replay soak through the whole daemon."""
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import random
+import subprocess
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -66,3 +69,44 @@ def test_a_real_trend_shows_in_every_estimator(soak: ModuleType) -> None:
 def test_too_short_a_series_is_reported_not_fitted(soak: ModuleType) -> None:
     assert soak.memory_figures(series(0.0, 0.0)[:2], warmup=60, window=60) is None
     assert soak.theil_sen([1.0, 2.0, 3.0], [5.0, 7.0, 9.0]) == pytest.approx(2.0)
+
+
+def test_a_short_200_khz_replay_soak_loses_nothing_and_reports_its_figures(
+        tmp_path: Path) -> None:
+    """The whole bench at 200 kHz (1.9 MB messages), flat out and lossless, for 2 s of
+    wall time: every sample published is recorded, and the report gives the rate, the
+    samples in and out, the loss, memory and fds per process and the recorder's heap
+    switch (its INFO line, logged at the first message above 256 KB)."""
+    bench = Path(__file__).resolve().parents[1] / "bench" / "bench_soak.py"
+    out_json = tmp_path / "soak.json"
+    proc = subprocess.run(
+        [sys.executable, str(bench), "--rate", "200000", "--loop-s", "0.2", "--hours", "1",
+         "--speed", "0", "--max-wall", "2", "--every", "0.25", "--warmup", "0",
+         "--window", "0.5", "--rotate-mb", "64", "--keep-gb", "2", "--json", str(out_json)],
+        capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    report = json.loads(out_json.read_text())["report"]
+    assert report["rate_hz"] == 200000
+    fs = report["samples_in"]
+    assert fs >= 200000, fs  # at least 1 s of 200 kHz data went through
+    assert report["samples_out"]["raw/forces"] == fs
+    assert report["samples_out"]["decoded"] == fs
+    assert report["lost"] == {"raw/forces": 0, "decoded": 0}
+    assert report["holes"]["raw/forces"] == report["holes"]["decoded"] == 0
+    assert report["recorder"]["dropped"] == 0
+    assert report["errors"] == 0, report["problems"]
+    assert report["heap_switch"] is not None and "raw/forces messages of" in report["heap_switch"]
+    assert 0 <= report["heap_switch_s"] < 60  # at the first raw/forces message
+    for name in ("record", "decode", "acquire"):
+        m = report["memory"][name]
+        assert m is not None, name
+        for key in ("rss_start", "rss_end", "lsq_growth", "ts_growth", "ts_floor_growth",
+                    "fds_start", "fds_end"):
+            assert key in m, (name, key)
+    text = proc.stdout
+    assert "of 200 kHz data" in text
+    assert f"samples in (the acquisition's final status): {fs} force samples" in text
+    assert f"raw/forces {fs} (holes 0), decoded {fs} (holes 0)" in text
+    assert "lost (samples in - samples out): raw/forces 0, decoded 0" in text
+    assert "recorder heap switch: yes" in text
+    assert "| record |" in text and "samples/s" in text
