@@ -16,7 +16,7 @@ A service that runs for months must not grow. Two modes:
   of dropping; the run ends when `--hours` of data have been recorded (or at
   `--max-wall`).
   At 200 kHz (`--rate 200000`: 1.9 MB raw/forces messages of 100 ms) the defaults
-  scale: a 10 s loop (`--loop-s`, 2 M samples), 256 MB files and 2 GB kept; the run
+  scale: a 10 s loop (`--loop-s`, 2 M samples), 256 MB files and 4 GB kept; the run
   refuses to start if those (plus the loop) do not fit in a quarter of the free disk.
 - `--mode sim`: the daemon's default sources (the simulated sensor at `--rate`, 1 kHz
   by default, and the simulated IMU at 200 Hz), the default fused decoder and the
@@ -62,6 +62,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -240,6 +241,8 @@ class FileScanner:
         import cbor2
         from mcap.reader import make_reader
 
+        from wire import codec
+
         files = sorted(self.directory.glob("sixaxis-*.mcap"))
         ready = files if final else files[:-1]  # the newest one is still being written
         for path in ready:
@@ -251,21 +254,28 @@ class FileScanner:
                 with path.open("rb") as f:
                     for _, channel, message in make_reader(f).iter_messages(
                             topics=[*self.samples, "status"], log_time_order=False):
-                        doc = cbor2.loads(message.data)  # arrays stay opaque (tags)
                         if channel.topic == "status":
+                            doc = cbor2.loads(message.data)
                             self.status[doc["component"]] = dict(doc["counters"])
                             continue
-                        field = "volts" if channel.topic == "raw/forces" else "acc"
-                        n = int(doc[field].value[0][0])
-                        first = int(doc["header"]["first_sample"])
+                        # the header only: a full decode of 2 MB blocks (200 kHz) made
+                        # the scan as slow as the chain, and retention would outrun it
+                        head = codec.peek(channel.topic, message.data)
+                        n, first = head.samples, head.header.first_sample
                         t = channel.topic
                         expected = self.next.get(t)
                         if expected is not None and first > expected:
                             self.holes[t] += first - expected
                         self.next[t] = max(expected or 0, first + n)
                         self.samples[t] += n
-            except (OSError, ValueError) as exc:  # pruned under us, or truncated at stop
+            except (OSError, ValueError, codec.DecodeError) as exc:  # pruned, or truncated
                 print(f"  scan {path.name}: {exc}", file=sys.stderr)
+
+    def run(self, stop: threading.Event, period: float) -> None:
+        """Scan every `period` s until `stop` (a thread of its own: at 200 kHz a scan
+        takes seconds, and the memory must still be sampled every `--every`)."""
+        while not stop.wait(period):
+            self.scan()
 
 
 def main() -> int:
@@ -280,7 +290,7 @@ def main() -> int:
     ap.add_argument("--rotate-mb", type=float, default=None,
                     help="replay: recorder.rotate_mb (default: 50; 256 above 10 kHz)")
     ap.add_argument("--keep-gb", type=float, default=None,
-                    help="replay: recorder.keep_gb (default: 0.5; 2 above 10 kHz)")
+                    help="replay: recorder.keep_gb (default: 0.5; 4 above 10 kHz)")
     ap.add_argument("--backlog-s", type=float, default=None,
                     help="bus.backlog_s for the run (default: the daemon's, 30 s)")
     ap.add_argument("--max-wall", type=float, default=900.0,
@@ -315,7 +325,7 @@ def main() -> int:
     if args.rotate_mb is None:
         args.rotate_mb = 256.0 if fast else 50.0
     if args.keep_gb is None:
-        args.keep_gb = 2.0 if fast else 0.5
+        args.keep_gb = 4.0 if fast else 0.5  # the scan's slack
     if args.nice:
         os.nice(args.nice)  # inherited by `sixaxis run` and its children
 
@@ -364,10 +374,14 @@ def main() -> int:
                            text=True, cwd=tmp)
     log_file.close()  # the child has its own copy
     scanner = FileScanner(rec)
+    scan_stop = threading.Event()
+    scan_thread = threading.Thread(target=scanner.run, args=(scan_stop, min(args.every, 2.0)),
+                                   name="soak-scan", daemon=True)
     series: dict[str, list[tuple[float, float, float, int]]] = {}
     smaps: dict[str, list[tuple[float, dict[str, int]]]] = {}
     counters: dict[str, dict[str, int]] = {}
     target = args.hours * 3600 * args.rate  # samples of data at --rate
+    restarts: list[tuple[float, str]] = []  # (s, process) of children that went away
     t0_wall = time.time()
     try:
         deadline = time.monotonic() + 600  # decode compiles its kernels before acquire starts
@@ -382,20 +396,33 @@ def main() -> int:
         smaps = {name: [] for name in kids.values()}
         t0 = time.monotonic()
         t0_wall = time.time()
+        scan_thread.start()
         last_dump = t0
         while time.monotonic() - t0 < wall and run.poll() is None:
             if (args.mode == "replay"
                     and scanner.status.get("acquire", {}).get("force_samples", 0) >= target):
                 break
             now = time.monotonic() - t0
-            for pid, name in kids.items():
+            gone = [pid for pid in kids if pid != run.pid and not Path(f"/proc/{pid}").exists()]
+            if gone:
+                # a child restarted by `sixaxis run` (e.g. its watchdog): the new process
+                # is a series of its own ("decode#2"): memory starts afresh with it
+                for pid in gone:
+                    restarts.append((now, kids.pop(pid)))
+                for pid, sub in _children(run.pid).items():
+                    if pid not in kids:
+                        n = sum(1 for name in series if name.split("#")[0] == sub)
+                        name = f"{sub}#{n + 1}" if n else sub
+                        kids[pid] = name
+                        series.setdefault(name, [])
+                        smaps.setdefault(name, [])
+            for pid, name in list(kids.items()):
                 try:
                     rss, cpu = _sample(pid)
                 except OSError:
                     continue
                 series[name].append((now, rss, cpu, _fds(pid)))
                 smaps[name].append((now, _smaps(pid)))
-            scanner.scan()
             if args.json is not None and time.monotonic() - last_dump > 60:
                 last_dump = time.monotonic()  # a partial series survives a killed run
                 args.json.write_text(json.dumps({"series": series, "smaps": smaps}))
@@ -410,6 +437,9 @@ def main() -> int:
         except subprocess.TimeoutExpired:
             run.kill()
             out, _ = run.communicate()
+    scan_stop.set()
+    if scan_thread.is_alive():
+        scan_thread.join()
     scanner.scan(final=True)
     # The final status of each service (written into the recording at the stop).
     counters = scanner.status
@@ -465,6 +495,8 @@ def main() -> int:
               f"sampling started (negative: before it): {logged['heap_switch']}")
     else:
         print("recorder heap switch: no (no message above 256 KB, or not glibc)")
+    print(f"children restarted by `sixaxis run`: {len(restarts)}"
+          + "".join(f"; {name} gone at {t:.0f} s" for t, name in restarts[:10]))
     print(f"daemon log: {logged['warnings']} WARNING, {logged['errors']} ERROR lines"
           + "".join(f"\n  {line}" for line in logged["problems"]))  # type: ignore[attr-defined]
     print(f"data: {fs / args.rate / 3600:.2f} h of {rate_k} data in {elapsed:.0f} s of wall "
@@ -475,7 +507,7 @@ def main() -> int:
         "elapsed_s": elapsed, "samples_in": fs, "samples_out": dict(scanner.samples),
         "holes": dict(scanner.holes), "lost": {"raw/forces": lost_raw, "decoded": lost_dec},
         "recorder": r, "decoder_lost": lost, "files_scanned": scanner.files,
-        "samples_per_s": fs / max(elapsed, 1e-9), **logged,
+        "samples_per_s": fs / max(elapsed, 1e-9), "restarts": restarts, **logged,
         "memory": {name: memory_figures(rows, args.warmup, args.window)
                    for name, rows in series.items()},
     }
