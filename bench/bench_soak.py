@@ -288,9 +288,9 @@ def main() -> int:
     ap.add_argument("--loop-s", type=float, default=None,
                     help="replay: recording length, s (default: 60, at most 2 M samples)")
     ap.add_argument("--rotate-mb", type=float, default=None,
-                    help="replay: recorder.rotate_mb (default: 50; 256 above 10 kHz)")
+                    help="recorder.rotate_mb (default: 50; 256 above 10 kHz; sim: above it only)")
     ap.add_argument("--keep-gb", type=float, default=None,
-                    help="replay: recorder.keep_gb (default: 0.5; 4 above 10 kHz)")
+                    help="recorder.keep_gb (default: 0.5; 4 above 10 kHz; sim: above it only)")
     ap.add_argument("--backlog-s", type=float, default=None,
                     help="bus.backlog_s for the run (default: the daemon's, 30 s)")
     ap.add_argument("--max-wall", type=float, default=900.0,
@@ -330,10 +330,13 @@ def main() -> int:
         os.nice(args.nice)  # inherited by `sixaxis run` and its children
 
     tmp = Path(tempfile.mkdtemp(prefix="sixaxis-soak-"))
-    if args.mode == "replay":
+    # sim at 1 kHz: rotation by time only, as the daemon (a few GB a day); else retention
+    bounded = args.mode == "replay" or fast
+    if bounded:
         # The loop (lz4: about the raw size, 12 x 8 B per sample) plus what retention
         # keeps plus the open file: the disk stays bounded, well under what is free.
-        need = (args.loop_s * args.rate * 96 + args.keep_gb * 1e9 + 2 * args.rotate_mb * 1e6)
+        loop_bytes = args.loop_s * args.rate * 96 if args.mode == "replay" else 0.0
+        need = loop_bytes + args.keep_gb * 1e9 + 2 * args.rotate_mb * 1e6
         free = shutil.disk_usage(tmp).free
         if need > free / 4:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -358,6 +361,8 @@ def main() -> int:
         daq = f"sim://paper-table1?rate={args.rate:g}&ac=false"
         imu = "sim://paper-table1?rate=200"
         extra = f"rotate_minutes = {args.rotate_minutes:g}\n"
+        if fast:  # ~60 MB/s of files at 200 kHz: rotation by size and retention too
+            extra += f"rotate_mb = {args.rotate_mb:g}\nkeep_gb = {args.keep_gb:g}\n"
     cfg = tmp / "daemon.toml"
     cfg.write_text(
         f'[acquire]\ndaq = "{daq}"\nimu = "{imu}"\nendpoint = "tcp://127.0.0.1:{p1}"\n'
