@@ -3,6 +3,7 @@ and a short 200 kHz replay soak through the whole daemon."""
 
 from __future__ import annotations
 
+import datetime
 import importlib.util
 import json
 import random
@@ -110,3 +111,22 @@ def test_a_short_200_khz_replay_soak_loses_nothing_and_reports_its_figures(
     assert "lost (samples in - samples out): raw/forces 0, decoded 0" in text
     assert "recorder heap switch: yes" in text
     assert "| record |" in text and "samples/s" in text
+
+
+def test_the_log_gives_the_heap_switch_and_when_it_came(soak: ModuleType,
+                                                         tmp_path: Path) -> None:
+    log = tmp_path / "daemon.log"
+    log.write_text(
+        "2026-12-22 01:00:00,000 INFO sixaxis.run: started record (pid 1)\n"
+        "2026-12-22 01:00:02,500 INFO recording.writer: recorder: raw/forces messages of "
+        "2160546 bytes: blocks up to 32 MB now come from the heap (recording.heap)\n"
+        "2026-12-22 01:00:03,000 ERROR sixaxis.run: decode missed its watchdog (10 s): "
+        "killing it\n"
+        "  a traceback line without a time\n")
+    t0 = datetime.datetime(2026, 12, 22, 1, 0, 1).timestamp()  # local time, as logged
+    got = soak.read_log(log, t0)
+    assert "raw/forces messages of 2160546 bytes" in got["heap_switch"]
+    assert got["heap_switch_s"] == pytest.approx(1.5)
+    assert (got["warnings"], got["errors"]) == (0, 1)
+    assert "missed its watchdog" in got["problems"][0]
+    assert soak.read_log(tmp_path / "none.log", t0)["heap_switch"] is None
