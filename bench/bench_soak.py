@@ -285,6 +285,8 @@ def main() -> int:
     ap.add_argument("--hours", type=float, default=24.0, help="replay: hours of data")
     ap.add_argument("--speed", type=float, default=100.0,
                     help="replay: x real time; 0 = as fast as the chain goes, lossless")
+    ap.add_argument("--lossless", action="store_true",
+                    help="replay at --speed > 0: bus.lossless = true too (always at 0)")
     ap.add_argument("--loop-s", type=float, default=None,
                     help="replay: recording length, s (default: 60, at most 2 M samples)")
     ap.add_argument("--rotate-mb", type=float, default=None,
@@ -371,7 +373,8 @@ def main() -> int:
         f'{extra}[service]\nstate_dir = "{tmp / "state"}"\n'
         + "[bus]\n"
         + (f"backlog_s = {args.backlog_s:g}\n" if args.backlog_s is not None else "")
-        + ("lossless = true\n" if args.mode == "replay" and args.speed == 0 else ""))
+        + ("lossless = true\n" if args.mode == "replay" and (args.speed == 0 or args.lossless)
+           else ""))
     log_path = tmp / "daemon.log"  # every child's stderr (the supervisor passes it on)
     log_file = log_path.open("w")
     run = subprocess.Popen([sys.executable, "-m", "sixaxis.cli", "run", "--config", str(cfg),
