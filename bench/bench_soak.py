@@ -100,7 +100,7 @@ def memory_figures(rows: list[Row], warmup: float, window: float) -> dict[str, f
     resident at the same phase, between the transient buffers. Each slope is shown as
     growth over the run: slope x duration / median RSS.
     """
-    base = [r for r in rows if r[0] >= warmup]
+    base = [r for r in rows if r[0] >= warmup and r[1] > 0]  # 0: an exited process
     if len(base) < 3:
         return None
     t = [r[0] for r in base]
@@ -165,11 +165,21 @@ def _children(pid: int) -> dict[int, str]:
 
 
 def _sample(pid: int) -> tuple[float, float]:
-    """(RSS MB, CPU seconds user+system) of `pid`."""
+    """(RSS MB, CPU seconds user+system) of `pid`; OSError once it has exited."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    if fields[0] in ("Z", "X"):  # exited, not reaped yet: no memory to speak of
+        raise ProcessLookupError(pid)
     cpu = (int(fields[11]) + int(fields[12])) / TICK
     rss = int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * PAGE / 1e6
     return rss, cpu
+
+
+def _alive(pid: int) -> bool:
+    try:
+        _sample(pid)
+    except OSError:
+        return False
+    return True
 
 
 def _smaps(pid: int) -> dict[str, int]:
@@ -411,7 +421,7 @@ def main() -> int:
                     and scanner.status.get("acquire", {}).get("force_samples", 0) >= target):
                 break
             now = time.monotonic() - t0
-            gone = [pid for pid in kids if pid != run.pid and not Path(f"/proc/{pid}").exists()]
+            gone = [pid for pid in kids if pid != run.pid and not _alive(pid)]
             if gone:
                 # a child restarted by `sixaxis run` (e.g. its watchdog): the new process
                 # is a series of its own ("decode#2"): memory starts afresh with it

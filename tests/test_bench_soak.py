@@ -130,3 +130,10 @@ def test_the_log_gives_the_heap_switch_and_when_it_came(soak: ModuleType,
     assert (got["warnings"], got["errors"]) == (0, 1)
     assert "missed its watchdog" in got["problems"][0]
     assert soak.read_log(tmp_path / "none.log", t0)["heap_switch"] is None
+
+
+def test_samples_of_an_exited_process_are_left_out(soak: ModuleType) -> None:
+    rows = series(0.0, 0.0)
+    dead = [(t + 2000, 0.0, 0.0, 0) for t, _, _, _ in rows[:5]]  # a zombie reads as 0 MB
+    m = soak.memory_figures(rows + dead, warmup=60, window=60)
+    assert m is not None and m["rss_end"] == 240.0 and m["lsq_growth"] == pytest.approx(0.0)
