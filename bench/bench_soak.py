@@ -249,6 +249,7 @@ class FileScanner:
 
     def scan(self, final: bool = False) -> None:
         import cbor2
+        from mcap.exceptions import McapError
         from mcap.reader import make_reader
 
         from wire import codec
@@ -278,7 +279,7 @@ class FileScanner:
                             self.holes[t] += first - expected
                         self.next[t] = max(expected or 0, first + n)
                         self.samples[t] += n
-            except (OSError, ValueError, codec.DecodeError) as exc:  # pruned, or truncated
+            except (OSError, ValueError, McapError) as exc:  # pruned, or truncated
                 print(f"  scan {path.name}: {exc}", file=sys.stderr)
 
     def run(self, stop: threading.Event, period: float) -> None:
