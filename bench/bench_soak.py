@@ -64,6 +64,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
@@ -247,10 +248,26 @@ class FileScanner:
         self.files = 0
         self.status: dict[str, dict[str, int]] = {}  # newest counters per component
 
+    def _messages(self, path: Path) -> Iterator[tuple[str, bytes]]:
+        """(topic, payload) of the counted topics, in file order. A file left without its
+        summary (a recorder killed at the stop) gives the messages of its whole chunks."""
+        from mcap.reader import make_reader
+
+        from recording import reader
+
+        topics = [*self.samples, "status"]
+        if not reader.is_complete(path):
+            for raw in reader.iter_raw(path, topics, allow_truncated=True):
+                yield raw.topic, raw.payload
+            return
+        with path.open("rb") as f:
+            for _, channel, message in make_reader(f).iter_messages(
+                    topics=topics, log_time_order=False):
+                yield channel.topic, message.data
+
     def scan(self, final: bool = False) -> None:
         import cbor2
         from mcap.exceptions import McapError
-        from mcap.reader import make_reader
 
         from wire import codec
 
@@ -262,24 +279,21 @@ class FileScanner:
             self.done.add(path)
             self.files += 1
             try:
-                with path.open("rb") as f:
-                    for _, channel, message in make_reader(f).iter_messages(
-                            topics=[*self.samples, "status"], log_time_order=False):
-                        if channel.topic == "status":
-                            doc = cbor2.loads(message.data)
-                            self.status[doc["component"]] = dict(doc["counters"])
-                            continue
-                        # the header only: a full decode of 2 MB blocks (200 kHz) made
-                        # the scan as slow as the chain, and retention would outrun it
-                        head = codec.peek(channel.topic, message.data)
-                        n, first = head.samples, head.header.first_sample
-                        t = channel.topic
-                        expected = self.next.get(t)
-                        if expected is not None and first > expected:
-                            self.holes[t] += first - expected
-                        self.next[t] = max(expected or 0, first + n)
-                        self.samples[t] += n
-            except (OSError, ValueError, McapError) as exc:  # pruned, or truncated
+                for t, data in self._messages(path):
+                    if t == "status":
+                        doc = cbor2.loads(data)
+                        self.status[doc["component"]] = dict(doc["counters"])
+                        continue
+                    # the header only: a full decode of 2 MB blocks (200 kHz) made the
+                    # scan as slow as the chain, and retention would outrun it
+                    head = codec.peek(t, data)
+                    n, first = head.samples, head.header.first_sample
+                    expected = self.next.get(t)
+                    if expected is not None and first > expected:
+                        self.holes[t] += first - expected
+                    self.next[t] = max(expected or 0, first + n)
+                    self.samples[t] += n
+            except (OSError, ValueError, McapError) as exc:  # pruned under us, or damaged
                 print(f"  scan {path.name}: {exc}", file=sys.stderr)
 
     def run(self, stop: threading.Event, period: float) -> None:
