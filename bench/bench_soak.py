@@ -18,10 +18,17 @@ A service that runs for months must not grow. Two modes:
   At 200 kHz (`--rate 200000`: 1.9 MB raw/forces messages of 100 ms) the defaults
   scale: a 10 s loop (`--loop-s`, 2 M samples), 256 MB files and 4 GB kept; the run
   refuses to start if those (plus the loop) do not fit in a quarter of the free disk.
+  Niced on a shared machine, use `--speed 1 --lossless` there, not `--speed 0`: flat
+  out, every queue is full (ZeroMQ's 1000 messages of 1-2 MB per pipe: GBs of RSS), so
+  whenever the niced recorder is starved the decoder waits in its lossless publish
+  longer than the 10 s watchdog of `sixaxis run`, which kills it (BENCHMARKS.md, "Soak
+  at 200 kHz"). Paced, the queues stay near empty and a stall only fills them.
 - `--mode sim`: the daemon's default sources (the simulated sensor at `--rate`, 1 kHz
   by default, and the simulated IMU at 200 Hz), the default fused decoder and the
   recorder, paced in real time for `--seconds`, files rotated every `--rotate-minutes`
-  (10; the daemon's default is 60). Samples in and out as above, IMU samples too.
+  (10; the daemon's default is 60; above 10 kHz also by `--rotate-mb`, with retention
+  at `--keep-gb`). Samples in and out as above, IMU samples too. The simulator may not
+  keep up with 200 kHz on a loaded machine: the report's samples/s says what it made.
 
 Resident memory, CPU and open file descriptors of each process are sampled from /proc
 every `--every` seconds (and /proc/PID/smaps_rollup, saved with `--json`); the figures
@@ -42,8 +49,8 @@ benchmarks; its wall speed then says little (the report gives samples/s anyway).
     .venv/bin/python bench/bench_soak.py --hours 24 --speed 0 --max-wall 1380 --every 5
     .venv/bin/python bench/bench_soak.py --speed 0 --backlog-s 0 --keep-gb 2 --json soak.json
     .venv/bin/python bench/bench_soak.py --hours 24 --speed 100
-    .venv/bin/python bench/bench_soak.py --rate 200000 --hours 8 --speed 0 --nice 19 \
-        --max-wall 4200 --every 5 --json soak200.json
+    nice -n 19 .venv/bin/python bench/bench_soak.py --rate 200000 --speed 1 --lossless \
+        --max-wall 3420 --every 5 --warmup 300 --keep-gb 3 --json soak200.json
     .venv/bin/python bench/bench_soak.py --mode sim --seconds 5400 --warmup 120 --json rt.json
 """
 
