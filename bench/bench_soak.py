@@ -19,10 +19,10 @@ A service that runs for months must not grow. Two modes:
   scale: a 10 s loop (`--loop-s`, 2 M samples), 256 MB files and 4 GB kept; the run
   refuses to start if those (plus the loop) do not fit in a quarter of the free disk.
   Niced on a shared machine, use `--speed 1 --lossless` there, not `--speed 0`: flat
-  out, every queue is full (ZeroMQ's 1000 messages of 1-2 MB per pipe: GBs of RSS), so
-  whenever the niced recorder is starved the decoder waits in its lossless publish
-  longer than the 10 s watchdog of `sixaxis run`, which kills it (BENCHMARKS.md, "Soak
-  at 200 kHz"). Paced, the queues stay near empty and a stall only fills them.
+  out, every process is busy all the time and every queue full (ZeroMQ's 1000 messages
+  of 1-2 MB per pipe: GBs of RSS), and whenever other work took the cores the niced
+  decoder went 10 s without a watchdog ping and `sixaxis run` killed it (BENCHMARKS.md,
+  "Soak at 200 kHz"). Paced, the queues stay near empty and a stall only fills them.
 - `--mode sim`: the daemon's default sources (the simulated sensor at `--rate`, 1 kHz
   by default, and the simulated IMU at 200 Hz), the default fused decoder and the
   recorder, paced in real time for `--seconds`, files rotated every `--rotate-minutes`
