@@ -443,12 +443,12 @@ def main() -> int:
                     and scanner.status.get("acquire", {}).get("force_samples", 0) >= target):
                 break
             now = time.monotonic() - t0
-            gone = [pid for pid in kids if pid != run.pid and not _alive(pid)]
-            if gone:
-                # a child restarted by `sixaxis run` (e.g. its watchdog): the new process
-                # is a series of its own ("decode#2"): memory starts afresh with it
-                for pid in gone:
-                    restarts.append((now, kids.pop(pid)))
+            # A child restarted by `sixaxis run` (its watchdog, a crash) comes back after
+            # a back-off: the new process is a series of its own ("decode#2"), as its
+            # memory starts afresh.
+            for pid in [pid for pid in kids if pid != run.pid and not _alive(pid)]:
+                restarts.append((now, kids.pop(pid)))
+            if restarts:  # (cheap: /proc has ~100 entries; only once one went away)
                 for pid, sub in _children(run.pid).items():
                     if pid not in kids:
                         n = sum(1 for name in series if name.split("#")[0] == sub)
