@@ -543,7 +543,8 @@ def main() -> int:
           f"time = {fs / max(elapsed, 1e-9):,.0f} samples/s = "
           f"{fs / args.rate / max(elapsed, 1e-9):.2f} x real time{niced}")
     report = {
-        "mode": args.mode, "rate_hz": args.rate, "speed": args.speed, "nice": os.nice(0),
+        "mode": args.mode, "rate_hz": args.rate,
+        "speed": args.speed if args.mode == "replay" else None, "nice": os.nice(0),
         "elapsed_s": elapsed, "samples_in": fs, "samples_out": dict(scanner.samples),
         "holes": dict(scanner.holes), "lost": {"raw/forces": lost_raw, "decoded": lost_dec},
         "recorder": r, "decoder_lost": lost, "files_scanned": scanner.files,
