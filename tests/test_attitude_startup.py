@@ -128,28 +128,40 @@ def test_start_up_sigma_only_mode_is_validated_and_snapshotted() -> None:
             out1.quat[-1], out1.body_rate[-1], attitude_state=dict(state, version=3))
 
 
-# sha256 (first 32 hex digits) of quat, acc and eps of main at 32a4a7f (before the covariance
-# work was restructured in decoder.fused_kernel), 10 s of paper-table1 with 0.4 mN of force
-# noise in blocks of 1000, per bench preset (bench/bench_decode.py --fused). Recorded on
-# x86-64 (numpy's Generator and libm's sin/cos feed the simulation: another platform may
-# need them re-recorded from that commit).
-ESTIMATE_DIGESTS = {
-    "default-noimu": ("table3", None, "374a57ab9523013b3d1c0223fbeb3b1c"),
-    "default-table3": ("table3", "table3", "a70fcc3a9a4b266601b2cdf66556fbb5"),
-    "wt901": ("wt901", "wt901", "0041ca1df350b3412276d1956dd20463"),
-    "table3-dph": ("table3-dph", "table3-dph", "cb3a7c74cac298ead48e73060426acca"),
+# The four bench presets (bench/bench_decode.py --fused): label -> (AttitudeConfig.for_imu
+# name, simulated IMU model or None)
+PRESETS = {
+    "default-noimu": ("table3", None),
+    "default-table3": ("table3", "table3"),
+    "wt901": ("wt901", "wt901"),
+    "table3-dph": ("table3-dph", "table3-dph"),
 }
-# the tilt sigma summed over the samples, same runs (D's excess updates now keep its upper
-# triangle: the same to ~1e-13 relative; the estimate above bit for bit)
-SIGMA_SUMS = {"default-noimu": 114.98058719557099, "default-table3": 102.90251556522867,
-              "wt901": 232.87741562325738, "table3-dph": 167.66797327915074}
+# Sums of the tilt error (rad), |acc - truth|, |eps - truth| and of the tilt sigma over
+# 10 s of paper-table1 with 0.4 mN of force noise in blocks of 1000, per preset. The
+# restructured covariance work in decoder.fused_kernel gave the estimate of 32a4a7f bit
+# for bit on the machine that made it (BENCHMARKS.md: compared array by array); these
+# figures hold it to 1e-11 relative: a 1e-4 relative change of one noise setting moves
+# them by 5e-11 to 4e-8, while a CPU whose numpy, BLAS or libm round the simulated inputs
+# differently by an ulp does not fail it (hashes of the outputs would: einsum rounds by
+# block length on some CPUs).
+ESTIMATE_SUMS = {
+    "default-noimu": (106.27707284240296, 5443.246508726937, 79565.3631504533,
+        114.98058719557099),
+    "default-table3": (85.76410570070641, 3581.597017875085, 48643.52930206887,
+        102.90251556522867),
+    "wt901": (169.964459736597, 6719.276780850358, 80286.29789202791,
+        232.8774156232571),
+    "table3-dph": (147.7723328710242, 5200.317733327364, 66715.99085298323,
+        167.66797327915054),
+}
 
 
-def test_the_estimate_is_bit_identical_to_before_the_kernel_was_restructured() -> None:
-    import hashlib
+def preset_runs() -> dict[str, tuple[float, float, float, float]]:
+    """The ESTIMATE_SUMS figures of the code as it is."""
     import itertools
 
     from config.presets import load_model
+    from decoder.metrics import attitude_error
 
     model = load_model("paper-sim")
     motion = simulate(SCENARIOS["paper-table1"], RATE, 10.0)
@@ -157,7 +169,8 @@ def test_the_estimate_is_bit_identical_to_before_the_kernel_was_restructured() -
     forces = forces + np.random.default_rng(1).normal(0.0, 4e-4, forces.shape)
     imu_motion = simulate(SCENARIOS["paper-table1"], 200.0, 10.0)
     n, block = forces.shape[0], 1000
-    for label, (preset, kind, digest) in ESTIMATE_DIGESTS.items():
+    out: dict[str, tuple[float, float, float, float]] = {}
+    for label, (preset, kind) in PRESETS.items():
         parts: list[ImuInput | None] = [None] * (n // block)
         if kind is not None:
             o = ImuSimulator(200.0, ImuErrorModel.preset(kind), seed=1).apply(imu_motion)
@@ -168,10 +181,19 @@ def test_the_estimate_is_bit_identical_to_before_the_kernel_was_restructured() -
         outs = [dec.push(forces[i:i + block], imu=parts[c])
                 for c, i in enumerate(range(0, n, block))]
         outs.append(dec.flush())
-        h = hashlib.sha256()
-        for k in ("quat", "acc", "eps"):
-            h.update(np.ascontiguousarray(
-                np.concatenate([getattr(o, k) for o in outs if len(o)])).tobytes())
-        assert h.hexdigest()[:32] == digest, label
-        sig = float(np.concatenate([o.attitude_sigma for o in outs if len(o)])[:, 0].sum())
-        assert sig == pytest.approx(SIGMA_SUMS[label], rel=1e-12), label
+        got = {k: np.concatenate([getattr(r, k) for r in outs if len(r)])
+               for k in ("quat", "acc", "eps", "attitude_sigma")}
+        m = len(got["quat"])
+        # the errors against the truth, not the outputs: they are ~1 % of the signal, so
+        # a change of the filter moves them ~100x more in relative terms
+        tilt, _ = attitude_error(got["quat"], motion.quat[:m], model.g)
+        out[label] = (float(tilt.sum()), float(np.abs(got["acc"] - motion.acc[:m]).sum()),
+                      float(np.abs(got["eps"] - motion.eps[:m]).sum()),
+                      float(got["attitude_sigma"][:, 0].sum()))
+    return out
+
+
+def test_the_estimate_is_that_of_before_the_kernel_was_restructured() -> None:
+    got = preset_runs()
+    for label, want in ESTIMATE_SUMS.items():
+        assert got[label] == pytest.approx(want, rel=1e-11), label

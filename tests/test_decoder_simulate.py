@@ -52,9 +52,14 @@ def test_blocks_concatenate_exactly() -> None:
     whole = MotionStream(sc, 1000.0).next(2500)
     stream = MotionStream(sc, 1000.0)
     parts = [stream.next(n) for n in (1, 0, 999, 7, 1493)]
-    for field in ("t", "acc", "eps", "quat", "body_rate"):
+    for field in ("t", "acc", "eps", "quat"):
         joined = np.concatenate([getattr(p, field) for p in parts])
         assert np.array_equal(joined, getattr(whole, field)), field
+    # body_rate = R^T omega goes through np.einsum, whose vectorised inner loop rounds by
+    # the block's length on some CPUs (1 ulp, 3.6e-15 rad/s, seen on an AMD EPYC): equal
+    # to rounding, not bit for bit
+    joined = np.concatenate([p.body_rate for p in parts])
+    np.testing.assert_allclose(joined, whole.body_rate, rtol=0.0, atol=1e-12)
     assert stream.index == 2500
 
 
