@@ -4,7 +4,6 @@ and a short 200 kHz replay soak through the whole daemon."""
 from __future__ import annotations
 
 import datetime
-import importlib.util
 import json
 import random
 import subprocess
@@ -12,18 +11,13 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
+import benchmods
 import pytest
 
 
 @pytest.fixture(scope="module")
 def soak() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "bench" / "bench_soak.py"
-    spec = importlib.util.spec_from_file_location("bench_soak", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_soak"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmods.load("bench_soak")
 
 
 Row = tuple[float, float, float, int]

@@ -3,12 +3,10 @@ gyro. Each figure is computed two independent ways, and they must agree."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 from types import ModuleType
 
+import benchmods
 import pytest
 
 from decoder.simulate import SCENARIOS
@@ -16,13 +14,7 @@ from decoder.simulate import SCENARIOS
 
 @pytest.fixture(scope="module")
 def tb() -> ModuleType:
-    path = Path(__file__).resolve().parents[1] / "bench" / "bench_tilt_bound.py"
-    spec = importlib.util.spec_from_file_location("bench_tilt_bound", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_tilt_bound"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return benchmods.load("bench_tilt_bound")
 
 
 def test_the_frequency_integral_matches_its_closed_form(tb: ModuleType) -> None:
